@@ -1,0 +1,751 @@
+"""Policy-Consistent Prioritized Experience Replay (PC-PER) for multi-agent off-policy RL.
+
+NumPy and the standard library only: copy this file into any project.
+
+Algorithm 1 of the paper, line by line:
+
+    d_i(tau)                               gaussian_kl (stochastic) or l2_drift (deterministic)
+    C(tau) = 1/N sum_i d_i(tau)            policy_drift
+    zeta_{t+1} = kappa zeta_t, zeta_t / kappa or zeta_t       adapt_radius
+    W_t = {tau in B : C(tau) <= zeta_t}    consistency_window
+    p(tau) = (delta(tau) + eps)^alpha      td_priority
+    P(tau) = p(tau) / sum_{W_t} p          sample_indices
+
+These pure functions are the specification. `ReplayBuffer` runs the same loop fast: it stores each
+transition with the policy snapshot psi that acted, caches its drift C, and samples a batch in
+time that grows with log(capacity) instead of capacity. The tests check that its sampling
+distribution is the one `sample_indices` defines.
+
+How the fast path works. zeta only ever moves by factors of kappa from zeta_0, so it lives on a
+ladder zeta_0 kappa^k. Each row sits in the drift bucket of the lowest rung at or above its drift,
+so the window at rung k is the union of buckets <= k. Rows are grouped in blocks of FAN; the buffer
+keeps, per bucket and block, the summed priority, and a FAN-ary hierarchy of the summed priority
+inside the current window. A draw picks a top node by one small cumsum, descends, and picks a row
+inside its block; moving zeta by one rung adds or drops one bucket's block sums. Rungs off the
+ladder (reachable only with the safeguards off) fall back to the reference functions, exactly.
+
+Departures from the paper (SPEC.md section 4; each can be switched off):
+  * `clamp_zeta`: zeta is kept within the drift buckets that hold rows, where moving it changes the
+    window. The paper's open-loop rule otherwise runs zeta off to 0 or infinity in a few dozen steps.
+  * `min_window`: if fewer than `min_window` rows are inside the window, it is widened, rung by rung,
+    until it holds at least that many of the lowest-drift rows. The radius used is `zeta_eff`.
+  * Drift is cached per row and refreshed for the sampled batch and a round-robin chunk per update
+    (`refresh_rows`; "all" recomputes the whole buffer, i.e. Algorithm 1 taken literally).
+"""
+
+import json
+import math
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+# Replay strategies: which rows are eligible (windowed) and whether TD priority weights them.
+# `is` and `refer` sample uniformly; their corrections act on the losses and use the stored snapshot.
+STRATEGIES = {
+    "uniform": dict(prioritized=False, windowed=False),
+    "per": dict(prioritized=True, windowed=False),
+    "pc": dict(prioritized=False, windowed=True),
+    "pcper": dict(prioritized=True, windowed=True),
+    "is": dict(prioritized=False, windowed=False),
+    "refer": dict(prioritized=False, windowed=False),
+}
+
+# The snapshot psi recorded per agent, and what a fresh psi_new must provide to compute drift.
+POLICY_KINDS = {
+    "gaussian": (("mean", "log_std", "u"), ("mean", "log_std")),
+    "deterministic": (("mu",), ("mu",)),
+}
+
+FAN = 32  # rows per block, and children per node of the sampling hierarchy
+TOP = 1024  # the hierarchy stops once a level has at most this many nodes (one cumsum draws there)
+
+
+# ---------------------------------------------------------------------------------------------
+# Algorithm 1 as pure functions
+# ---------------------------------------------------------------------------------------------
+
+def _kl_terms(m0, s0, m1, s1):
+    """Per-dimension KL(N(m0, e^2s0) || N(m1, e^2s1)) in float64, for log-stds s0, s1:
+    log(sigma1/sigma0) + (sigma0^2 + (m0 - m1)^2) / (2 sigma1^2) - 1/2."""
+    ds = np.subtract(s0, s1, dtype=np.float64)
+    dm = np.subtract(m0, m1, dtype=np.float64)
+    return 0.5 * (np.exp(2.0 * ds) + dm * dm * np.exp(np.multiply(-2.0, s1, dtype=np.float64))) - ds - 0.5
+
+
+def gaussian_kl(mean_old, log_std_old, mean_new, log_std_new):
+    """KL(old || new) of diagonal Gaussians, summed over the last (action) axis.
+
+    Each input: (n, A). Returns (n,) float64. For tanh-Gaussian policies pass the pre-tanh
+    Gaussian: tanh is a bijection, so this is the KL of the squashed policies too.
+    """
+    kl = _kl_terms(mean_old, log_std_old, mean_new, log_std_new).sum(axis=-1)
+    return np.maximum(kl, 0.0)  # rounding can leave -1e-17 where the policies agree
+
+
+def l2_drift(mu_old, mu_new):
+    """Euclidean distance between deterministic actions: (n, A), (n, A) -> (n,) float64."""
+    diff = np.asarray(mu_old, np.float64) - np.asarray(mu_new, np.float64)
+    return np.sqrt(np.sum(diff * diff, axis=-1))
+
+
+def policy_drift(psi_old, psi_new, kind):
+    """C(tau) = 1/N sum_i d_i(tau): the mean over agents of each agent's policy drift.
+
+    psi_old, psi_new: lists over the N agents of dicts of (n, A_i) arrays ("mean", "log_std" for
+    kind "gaussian"; "mu" for "deterministic"). Returns (n,) float64.
+    """
+    if kind not in POLICY_KINDS:
+        raise ValueError(f"kind must be one of {list(POLICY_KINDS)}; got {kind!r}")
+    if len(psi_old) != len(psi_new):
+        raise ValueError(f"psi_old has {len(psi_old)} agents but psi_new has {len(psi_new)}")
+    if kind == "gaussian":
+        d = [gaussian_kl(o["mean"], o["log_std"], n["mean"], n["log_std"]) for o, n in zip(psi_old, psi_new)]
+    else:
+        d = [l2_drift(o["mu"], n["mu"]) for o, n in zip(psi_old, psi_new)]
+    return np.mean(d, axis=0)
+
+
+def adapt_radius(zeta, median_drift, zeta_target, kappa):
+    """The PPO-style controller: zeta * kappa if median > 1.5 target, / kappa if < 0.5 target."""
+    if median_drift > 1.5 * zeta_target:
+        return zeta * kappa
+    if median_drift < 0.5 * zeta_target:
+        return zeta / kappa
+    return zeta
+
+
+def consistency_window(drift, zeta):
+    """W_t as a mask: drift (n,) -> (n,) bool, True where C(tau) <= zeta."""
+    # np.float64: NumPy 2 would otherwise round a Python float to float32 drift's precision
+    return np.asarray(drift) <= np.float64(zeta)
+
+
+def td_priority(td_error, alpha, eps):
+    """p(tau) = (delta(tau) + eps)^alpha for non-negative TD errors delta: (n,) -> (n,) float64."""
+    return (np.asarray(td_error, np.float64) + eps) ** alpha
+
+
+def sample_indices(priority, window, batch_size, rng):
+    """batch_size i.i.d. row indices with P(tau) = p(tau) 1[tau in W] / sum_{W} p.
+
+    priority: (n,) >= 0; window: (n,) bool; rng: np.random.Generator. Returns (batch_size,) int64.
+    """
+    mass = np.cumsum(np.where(window, priority, 0.0))
+    if not mass.size or mass[-1] <= 0:
+        raise ValueError("the window holds no row with positive priority: nothing to sample")
+    # side="right": the first row whose cumulative mass exceeds u, so zero-mass rows are never drawn
+    return np.searchsorted(mass, rng.random(batch_size) * mass[-1], side="right")
+
+
+# ---------------------------------------------------------------------------------------------
+# Storage
+# ---------------------------------------------------------------------------------------------
+
+@dataclass
+class Batch:
+    """A sampled minibatch. Per-agent lists hold (B, dim_i) float32 arrays.
+
+    rew: (B, N); state, next_state: (B, state_dim); terminated: (B,) (1.0 = terminal; truncation is
+    never stored as terminal); psi: per agent a dict of (B, A_i) arrays, the snapshot recorded when
+    the row was collected; idx: (B,) row indices for update_priorities / update_drift; weights: (B,)
+    loss weights (ones unless PER weights are on).
+    """
+    obs: list
+    act: list
+    rew: np.ndarray
+    next_obs: list
+    state: np.ndarray
+    next_state: np.ndarray
+    terminated: np.ndarray
+    psi: list
+    idx: np.ndarray
+    weights: np.ndarray
+
+
+def _check_int(name, value, low):
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}; got {value!r}")
+    return int(value)
+
+
+def _check_finite(name, x):
+    if not np.isfinite(x).all():
+        raise ValueError(f"{name} contains NaN or inf")
+
+
+_BEFORE = np.triu(np.ones((FAN, FAN)), 1)  # weights @ _BEFORE: the mass of the children before each
+
+
+def _choose(weights, u):
+    """One descent step per draw: weights (B, FAN) of the children, u (B,) in [0, their sum).
+
+    Returns the child (B,) whose mass interval holds u, clipped to FAN - 1 when rounding puts u past
+    the end, and u relative to that child (B,). A matmul gives the prefix sums: it is several times
+    faster than cumsum along a short axis.
+    """
+    before = weights @ _BEFORE
+    child = np.count_nonzero(before + weights <= u[:, None], axis=1)
+    np.minimum(child, FAN - 1, out=child)
+    return child, u - before.ravel()[np.arange(len(u)) * FAN + child]
+
+
+class ReplayBuffer:
+    """A FIFO replay buffer for N agents that implements every strategy's sampling.
+
+    obs_dims, act_dims: per-agent sizes (lists of N ints); state_dim: global state size.
+    kind: "gaussian" (snapshot: pre-tanh mean, log_std and sample u) or "deterministic" (mu).
+    strategy: one of STRATEGIES. zeta_target, kappa: the paper's controller (0.04, 3), with
+    zeta_0 = zeta_target. alpha, eps: priority exponent and offset. beta0: PER importance weights
+    (None = off, the paper's setting), annealed linearly to 1 over beta_steps samples.
+    min_window: the smallest window (None = each sample call's batch size, 0 = off).
+    clamp_zeta: keep zeta where it changes the window. refresh_rows: rows whose drift
+    `refresh_drift` recomputes per call (int or "all"). median_rows: the random subset the
+    controller takes the median over. seed: int, None or np.random.Generator.
+
+    Per learner update: sample, update_priorities and update_drift with the batch's TD error and
+    fresh snapshot, refresh_drift, update_radius.
+
+    Relation to Definition 1: a sampled row's *cached* drift is <= zeta_eff, but the cache may be
+    stale by up to one refresh sweep. `consistent(idx, psi_new)` recomputes the batch's drift from
+    the learner's fresh snapshot and says which rows are zeta_eff-consistent now; giving the others
+    zero weight replays an exactly consistent batch. With both safeguards off, zeta_eff = zeta_t.
+    """
+
+    def __init__(self, obs_dims, act_dims, state_dim, capacity, kind="gaussian", strategy="pcper",
+                 zeta_target=0.04, kappa=3.0, alpha=0.6, eps=1e-6, beta0=None, beta_steps=1_000_000,
+                 min_window=None, clamp_zeta=True, refresh_rows=256, median_rows=4096, seed=None):
+        if strategy not in STRATEGIES:
+            raise ValueError(f"strategy must be one of {list(STRATEGIES)}; got {strategy!r}")
+        if kind not in POLICY_KINDS:
+            raise ValueError(f"kind must be one of {list(POLICY_KINDS)}; got {kind!r}")
+        if len(obs_dims) != len(act_dims) or not len(obs_dims):
+            raise ValueError(f"obs_dims and act_dims must list the same N >= 1 agents; "
+                             f"got {len(obs_dims)} and {len(act_dims)}")
+        self.obs_dims = [_check_int("obs_dims[i]", d, 1) for d in obs_dims]
+        self.act_dims = [_check_int("act_dims[i]", d, 1) for d in act_dims]
+        self.state_dim = _check_int("state_dim", state_dim, 1)
+        self.capacity = _check_int("capacity", capacity, 1)
+        for name, value, ok, rule in (("kappa", kappa, lambda v: v > 1, "> 1"),
+                                      ("zeta_target", zeta_target, lambda v: v > 0, "> 0"),
+                                      ("alpha", alpha, lambda v: v >= 0, ">= 0"),
+                                      ("eps", eps, lambda v: v > 0, "> 0")):
+            if not isinstance(value, (int, float, np.number)) or not np.isfinite(value) or not ok(value):
+                raise ValueError(f"{name} must be a finite number {rule}; got {value!r}")
+        if beta0 is not None and not (isinstance(beta0, (int, float)) and 0 <= beta0 <= 1):
+            raise ValueError(f"beta0 must be None (off) or in [0, 1]; got {beta0!r}")
+        if refresh_rows != "all":
+            _check_int("refresh_rows (or 'all')", refresh_rows, 0)
+        self.kind, self.strategy = kind, strategy
+        self.prioritized = STRATEGIES[strategy]["prioritized"]
+        self.windowed = STRATEGIES[strategy]["windowed"]
+        self.zeta_target, self.kappa = float(zeta_target), float(kappa)
+        self.alpha, self.eps = float(alpha), float(eps)
+        self.beta0, self.beta_steps = beta0, _check_int("beta_steps", beta_steps, 1)
+        self.min_window = None if min_window is None else _check_int("min_window", min_window, 0)
+        self.clamp_zeta, self.refresh_rows = bool(clamp_zeta), refresh_rows
+        self.median_rows = _check_int("median_rows", median_rows, 1)
+        self.rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+        self.n_agents = len(self.obs_dims)
+
+        # One float32 record per row, so a batch is one gather. Each field holds all agents side by
+        # side (obs_0 | obs_1 | ...), so drift over all agents is one vectorised pass.
+        self._agent_cols = {"obs": self.obs_dims, "next_obs": self.obs_dims, "act": self.act_dims}
+        self._agent_cols.update({key: self.act_dims for key in POLICY_KINDS[kind][0]})
+        widths = dict(obs=sum(self.obs_dims), next_obs=sum(self.obs_dims), act=sum(self.act_dims),
+                      rew=self.n_agents, state=self.state_dim, next_state=self.state_dim, terminated=1)
+        widths.update({key: sum(self.act_dims) for key in POLICY_KINDS[kind][0]})
+        self._field, start = {}, 0
+        for name, width in widths.items():
+            self._field[name] = slice(start, start + width)
+            start += width
+        self.record = np.zeros((self.capacity, start), np.float32)
+        self._act_starts = np.cumsum([0] + self.act_dims[:-1])
+        # per-agent column slices of each per-agent field, for handing out batch views
+        self._agent_slices = {}
+        for name, dims in self._agent_cols.items():
+            edges = self._field[name].start + np.cumsum([0] + dims)
+            self._agent_slices[name] = [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
+
+        # The ladder zeta_0 kappa^k, k in [-R, R], spans zeta_0 * 1e-8 .. 1e8 (at most 30 rungs a side).
+        self._R = min(30, math.ceil(8 * math.log(10) / math.log(self.kappa)))
+        self.ladder = self.zeta_target * self.kappa ** np.arange(-self._R, self._R + 1, dtype=np.float64)
+        # windowed: one bucket per rung plus one above the ladder; then one more for empty rows
+        self._n_buckets = len(self.ladder) + 1 if self.windowed else 1
+        self._empty = self._n_buckets
+        n_blocks = -(-self.capacity // FAN)
+        # float32 halves the memory a draw touches; the sums over blocks are kept in float64
+        self.priority = np.zeros(n_blocks * FAN, np.float32)  # padded to whole blocks, zero mass
+        self.bucket = np.full(n_blocks * FAN, self._empty, np.int8)
+        self.drift = np.zeros(self.capacity, np.float32)
+        self.added_at = np.zeros(self.capacity, np.int64)  # insertion count, for replay age
+        self.drift_at = np.zeros(self.capacity, np.int64)  # update count when drift was computed
+        self._count = np.zeros(self._n_buckets + 1, np.int64)
+        self._count[self._empty] = self.capacity
+        # window mass per node: level 0 per block, level l per FAN^l blocks, padded to whole parents
+        sizes = [n_blocks]
+        while sizes[-1] > TOP:
+            sizes.append(-(-sizes[-1] // FAN))
+        self._mass = [np.zeros(sizes[l + 1] * FAN if l + 1 < len(sizes) else sizes[l]) for l in range(len(sizes))]
+        self._bucket_mass = np.zeros((self._n_buckets + 1, len(self._mass[0])))
+        self._window_level = self._R if self.windowed else 0  # the bucket index the window mass is at
+        # PER weights' normaliser needs the window's minimum priority: per bucket and block, exact.
+        self._block_min = np.full((self._n_buckets + 1, n_blocks), np.inf) if beta0 is not None else None
+        self._bucket_min = np.full(self._n_buckets + 1, np.inf)
+
+        self.size = self.ptr = self.n_added = self.n_updates = 0
+        self.max_priority = 1.0
+        self.rung = 0  # zeta_t = zeta_0 kappa^rung
+        self._refresh_cursor = 0
+        self._last = dict(median_drift=float("nan"), rung_eff=0, clamped=False,
+                          sample_age=float("nan"), sample_staleness=float("nan"))
+
+    # --- the ladder -----------------------------------------------------------------------------
+
+    def _zeta_of(self, rung):
+        i = rung + self._R
+        return float(self.ladder[i]) if 0 <= i < len(self.ladder) else self.zeta_target * self.kappa ** rung
+
+    @property
+    def zeta(self):
+        """The trust-region radius zeta_t (after the clamp safeguard, if on)."""
+        return self._zeta_of(self.rung)
+
+    @property
+    def zeta_eff(self):
+        """The radius the last sample's window used: zeta_t, widened by the min_window safeguard."""
+        return self._zeta_of(self._last["rung_eff"]) if self.windowed else float("inf")
+
+    def _rung_at_least(self, d):
+        """The lowest rung whose zeta is >= d."""
+        if d <= 0:
+            return -self._R
+        k = math.ceil(math.log(d / self.zeta_target) / math.log(self.kappa))
+        while self._zeta_of(k) < d:
+            k += 1
+        while self._zeta_of(k - 1) >= d:
+            k -= 1
+        return k
+
+    def _on_ladder(self, level):
+        return 0 <= level < len(self.ladder) if self.windowed else level == 0
+
+    # --- input checks ---------------------------------------------------------------------------
+
+    def _rows(self, name, x, width, n):
+        a = np.asarray(x, np.float32)
+        if a.shape != (n, width) and not (n == 1 and a.shape == (width,)):
+            raise ValueError(f"{name} must have shape ({n}, {width}); got {a.shape}")
+        _check_finite(name, a)
+        return a.reshape(n, width)
+
+    def _agents(self, name, xs, dims, n):
+        """Check a per-agent list of (n, dims[i]) arrays; return them side by side, (n, sum dims)."""
+        if not isinstance(xs, (list, tuple)) or len(xs) != self.n_agents:
+            got = f"{type(xs).__name__} of length {len(xs)}" if hasattr(xs, "__len__") else type(xs).__name__
+            raise ValueError(f"{name} must be a list of {self.n_agents} per-agent arrays; got {got}")
+        xs = [np.asarray(x) for x in xs]
+        for i, (x, d) in enumerate(zip(xs, dims)):
+            if x.shape != (n, d) and not (n == 1 and x.shape == (d,)):
+                raise ValueError(f"{name}[{i}] must have shape ({n}, {d}); got {x.shape}")
+        side_by_side = np.concatenate([x.reshape(n, d) for x, d in zip(xs, dims)], axis=1, dtype=np.float32)
+        _check_finite(name, side_by_side)
+        return side_by_side
+
+    def _snapshot(self, name, psi, n, keys):
+        """Check a per-agent list of snapshot dicts; return {key: (n, sum act_dims)}."""
+        if not isinstance(psi, (list, tuple)) or len(psi) != self.n_agents:
+            raise ValueError(f"{name} must be a list of {self.n_agents} per-agent dicts")
+        for i, p in enumerate(psi):
+            missing = [k for k in keys if not isinstance(p, dict) or k not in p]
+            if missing:
+                raise ValueError(f"{name}[{i}] must be a dict with keys {list(keys)} for kind "
+                                 f"{self.kind!r}; missing {missing}")
+        return {k: self._agents(f"{name}[.][{k!r}]", [p[k] for p in psi], self.act_dims, n) for k in keys}
+
+    def _check_idx(self, idx):
+        idx = np.asarray(idx)
+        if idx.ndim != 1 or not (idx.dtype.kind in "iu" or idx.size == 0):
+            raise ValueError(f"idx must be a 1-d integer array; got {idx.dtype} of shape {idx.shape}")
+        if idx.size and (idx.min() < 0 or idx.max() >= self.size):
+            raise ValueError(f"idx must lie in [0, {self.size}) (the rows stored); "
+                             f"got values in [{idx.min()}, {idx.max()}]")
+        return idx.astype(np.int64)
+
+    # --- writing --------------------------------------------------------------------------------
+
+    def add(self, obs, act, rew, next_obs, state, next_state, terminated, psi):
+        """Store one transition or a batch of n.
+
+        obs, next_obs: per-agent lists of (n, obs_dim_i) (or (obs_dim_i,) for one transition);
+        act: per-agent (n, act_dim_i) in [-1, 1]; rew: (n, N); state, next_state: (n, state_dim);
+        terminated: (n,) bool; psi: per-agent dicts of (n, act_dim_i), the policy that acted.
+        Everything is checked before anything is written. New rows get drift 0 and the running
+        maximum priority. Returns the (n,) row indices written.
+        """
+        state_arr = np.asarray(state)
+        n = {1: 1, 2: state_arr.shape[0] if state_arr.ndim == 2 else 0}.get(state_arr.ndim, 0)
+        if n < 1:
+            raise ValueError(f"state must have shape (state_dim,) or (n, state_dim); got {state_arr.shape}")
+        if n > self.capacity:
+            raise ValueError(f"cannot add {n} rows to a buffer of capacity {self.capacity}")
+        term = np.asarray(terminated)
+        if term.size != n or term.ndim > 1 or not np.isin(term, (0, 1)).all():
+            raise ValueError(f"terminated must be {n} booleans (0/1); got {term!r:.80}")
+        row = np.empty((n, self.record.shape[1]), np.float32)
+        f = self._field
+        row[:, f["state"]] = self._rows("state", state, self.state_dim, n)
+        row[:, f["next_state"]] = self._rows("next_state", next_state, self.state_dim, n)
+        row[:, f["rew"]] = self._rows("rew", rew, self.n_agents, n)
+        row[:, f["terminated"]] = term.reshape(n, 1)
+        for name, xs in (("obs", obs), ("next_obs", next_obs), ("act", act)):
+            row[:, f[name]] = self._agents(name, xs, self._agent_cols[name], n)
+        for key, x in self._snapshot("psi", psi, n, POLICY_KINDS[self.kind][0]).items():
+            row[:, f[key]] = x
+
+        rows = (self.ptr + np.arange(n)) % self.capacity
+        self.record[rows] = row
+        # drift 0 is in the lowest bucket
+        self._set(rows, np.zeros(n, np.int8), np.full(n, self.max_priority if self.prioritized else 1.0))
+        self.drift[rows] = 0.0
+        self.drift_at[rows] = self.n_updates
+        self.added_at[rows] = self.n_added + np.arange(n)
+        self.n_added += n
+        self.ptr = (self.ptr + n) % self.capacity
+        self.size = min(self.size + n, self.capacity)
+        return rows
+
+    def _add_mass(self, blocks, delta):
+        """Add delta (m,) of window mass to blocks (m,) and their ancestors (duplicates add up)."""
+        for mass in self._mass:
+            np.add.at(mass, blocks, delta)
+            blocks = blocks // FAN
+
+    def _set(self, rows, bucket, priority):
+        """Give unique rows (m,) drift bucket (m,) and priority (m,), keeping every sum in step.
+
+        The sums are updated incrementally in float64; a draw that rounding sends to a row outside
+        the window is redrawn (see _sample_fast), so the sampling distribution stays exact.
+        """
+        priority = priority.astype(np.float32)  # the sums add exactly the values stored
+        old_bucket, old_p = self.bucket[rows], self.priority[rows].astype(np.float64)
+        new_p, blocks = priority.astype(np.float64), rows // FAN
+        both = np.concatenate([old_bucket, bucket])
+        np.add.at(self._bucket_mass, (both, np.concatenate([blocks, blocks])), np.concatenate([-old_p, new_p]))
+        if (old_bucket != bucket).any():
+            self._count -= np.bincount(old_bucket, minlength=len(self._count))
+            self._count += np.bincount(bucket, minlength=len(self._count))
+        level = self._window_level
+        self._add_mass(blocks, new_p * (bucket <= level) - old_p * (old_bucket <= level))
+        self.bucket[rows], self.priority[rows] = bucket, priority
+        if self._block_min is not None:
+            self._refresh_min(both, np.concatenate([blocks, blocks]))
+
+    def _refresh_min(self, buckets, blocks):
+        """Recompute the minimum priority of the touched (bucket, block) pairs and buckets."""
+        rows = blocks[:, None] * FAN + np.arange(FAN)
+        inside = self.bucket[rows] == buckets[:, None]
+        self._block_min[buckets, blocks] = np.where(inside, self.priority[rows], np.inf).min(axis=1)
+        for b in np.unique(buckets):  # the few buckets touched, not rows
+            self._bucket_min[b] = self._block_min[b].min()
+
+    def update(self, idx, td_error=None, psi_new=None):
+        """After a learner update on the sampled rows idx (B,): set their TD priority from
+        td_error (B,) >= 0, the joint |delta|, and their drift against psi_new, the current
+        policy's snapshot of them (per-agent dicts of (B, A_i): mean and log_std, or mu).
+        Either may be None. Returns the fresh drift (B,) float32, or None without psi_new.
+        """
+        idx = self._check_idx(idx)
+        if td_error is not None:
+            td = np.asarray(td_error, np.float64)
+            if td.shape != idx.shape:
+                raise ValueError(f"td_error must have shape {idx.shape} like idx; got {td.shape}")
+            _check_finite("td_error", td)
+            if (td < 0).any():
+                raise ValueError("td_error must be non-negative (pass |delta|)")
+        drift = None
+        if psi_new is not None:
+            drift = self._drift(idx, self._snapshot("psi_new", psi_new, len(idx), POLICY_KINDS[self.kind][1]))
+            drift = drift.astype(np.float32)
+            self.drift[idx] = drift  # a row drawn twice gets the same drift: same snapshot, same policy
+            self.drift_at[idx] = self.n_updates
+        # a row drawn twice keeps its last TD error, as a plain assignment would
+        order = np.argsort(idx, kind="stable")
+        rows = idx[order]
+        last = np.append(rows[1:] != rows[:-1], True)
+        rows = rows[last]
+        if td_error is not None and self.prioritized:
+            priority = td_priority(td[order[last]], self.alpha, self.eps)
+            self.max_priority = max(self.max_priority, float(priority.max()))
+        else:
+            priority = self.priority[rows]
+        if psi_new is not None and self.windowed:
+            bucket = np.searchsorted(self.ladder, self.drift[rows]).astype(np.int8)
+        else:
+            bucket = self.bucket[rows]
+        self._set(rows, bucket, priority)
+        return drift
+
+    def update_priorities(self, idx, td_error):
+        """update(idx, td_error=td_error): idx (B,) rows sampled, td_error (B,) >= 0 their |delta|."""
+        self.update(idx, td_error=td_error)
+
+    def _drift(self, idx, new):
+        """C(tau) of rows idx against new {key: (n, sum act_dims)}: all agents in one pass. (n,)"""
+        old = self.record[idx]
+        f = self._field
+        if self.kind == "gaussian":
+            terms = _kl_terms(old[:, f["mean"]], old[:, f["log_std"]], new["mean"], new["log_std"])
+            per_agent = np.maximum(np.add.reduceat(terms, self._act_starts, axis=1), 0.0)
+        else:
+            diff = old[:, f["mu"]] - np.asarray(new["mu"], np.float64)
+            per_agent = np.sqrt(np.add.reduceat(diff * diff, self._act_starts, axis=1))
+        return per_agent.sum(axis=1) * (1.0 / self.n_agents)
+
+    def update_drift(self, idx, psi_new):
+        """update(idx, psi_new=psi_new): recompute rows' drift; returns the fresh drift (B,)."""
+        return self.update(idx, psi_new=psi_new)
+
+    def consistent(self, idx, psi_new):
+        """The strict form of Definition 1: refresh rows idx from psi_new and return (B,) bool,
+        True where the row is zeta_eff-consistent now (zeta_eff of the last sample call)."""
+        return consistency_window(self.update_drift(idx, psi_new), self.zeta_eff)
+
+    def refresh_drift(self, psi_fn, rows=None):
+        """Recompute cached drift from a policy callable psi_fn(agent, obs (m, obs_dim)) -> psi dict.
+
+        rows: which rows (default: the next round-robin chunk of `refresh_rows`, or all of them).
+        """
+        if rows is None:
+            if not self.size or self.refresh_rows == 0:
+                return
+            if self.refresh_rows == "all" or self.refresh_rows >= self.size:
+                rows = np.arange(self.size)
+            else:
+                rows = (self._refresh_cursor + np.arange(self.refresh_rows)) % self.size
+                self._refresh_cursor = int(rows[-1] + 1) % self.size
+        rows = self._check_idx(rows)
+        ends = np.cumsum(self.obs_dims)
+        for start in range(0, len(rows), 65536):  # chunks bound the policy's memory on huge buffers
+            chunk = rows[start:start + 65536]
+            obs = np.split(self.record[chunk, self._field["obs"]], ends[:-1], axis=1)
+            self.update_drift(chunk, [psi_fn(i, o) for i, o in enumerate(obs)])
+
+    # --- the controller -------------------------------------------------------------------------
+
+    def update_radius(self):
+        """One controller step: the median cached drift, adapt_radius on the ladder, then the
+        clamp safeguard. Returns zeta_t.
+
+        The median is over the whole buffer while it holds at most median_rows rows. Beyond that it
+        is over a systematic random subset: every stride-th row from a random offset, an odd number
+        close to median_rows. Each row is equally likely to be in it, it spans all ages evenly, and
+        it costs a strided read instead of median_rows random gathers.
+        """
+        if not self.size:
+            return self.zeta
+        if self.size <= self.median_rows:
+            median = float(np.median(self.drift[:self.size]))
+        else:
+            stride = self.size // self.median_rows
+            sub = self.drift[int(self.rng.integers(stride)):self.size:stride]
+            sub = sub[:len(sub) - 1 + len(sub) % 2]  # an odd count: the median is one row's drift
+            median = float(np.partition(sub, len(sub) // 2)[len(sub) // 2])
+        self._last["median_drift"] = median
+        if not self.windowed:
+            return self.zeta
+        # Algorithm 1 moves zeta by one factor of kappa: one rung of the ladder.
+        self.rung += int(np.sign(adapt_radius(self.zeta, median, self.zeta_target, self.kappa) - self.zeta))
+        if self.clamp_zeta:
+            held = np.flatnonzero(self._count[:self._n_buckets])
+            low = int(held[0]) - self._R
+            high = (int(held[-1]) - self._R if held[-1] < len(self.ladder)
+                    else self._rung_at_least(float(self.drift[:self.size].max())))
+            clamped = min(max(self.rung, low), high)
+            self._last["clamped"] = clamped != self.rung
+            self.rung = clamped
+        return self.zeta
+
+    def _effective_rung(self, min_window):
+        """The rung the window is built at: zeta_t's, widened until it holds min_window rows."""
+        m = min(min_window, self.size)
+        if m == 0:
+            return self.rung
+        i = self.rung + self._R
+        if 0 <= i < len(self.ladder):
+            held = np.cumsum(self._count[:len(self.ladder)])
+            if held[i] >= m:
+                return self.rung
+            j = int(np.searchsorted(held, m))  # the first bucket at which the window holds m rows
+            if j < len(self.ladder):
+                return j - self._R
+        drift = self.drift[:self.size]  # off the ladder: count exactly
+        if np.count_nonzero(consistency_window(drift, self.zeta)) >= m:
+            return self.rung
+        return max(self.rung, self._rung_at_least(float(np.partition(drift, m - 1)[m - 1])))
+
+    def _window_size(self, rung):
+        if not self.windowed:
+            return self.size
+        i = rung + self._R
+        if 0 <= i < len(self.ladder):
+            return int(self._count[:i + 1].sum())
+        return int(np.count_nonzero(consistency_window(self.drift[:self.size], self._zeta_of(rung))))
+
+    # --- sampling -------------------------------------------------------------------------------
+
+    def sample(self, batch_size):
+        """Draw batch_size rows i.i.d. by the strategy's distribution; counts one learner update."""
+        batch_size = _check_int("batch_size", batch_size, 1)
+        if batch_size > self.size:
+            raise ValueError(f"cannot sample batch_size={batch_size} rows: the buffer holds {self.size}")
+        self.n_updates += 1
+        weights = np.ones(batch_size, np.float32)
+        if not self.prioritized and not self.windowed:
+            idx = self.rng.integers(0, self.size, batch_size)
+        else:
+            level = 0  # the bucket index of the window: `per` has one bucket
+            if self.windowed:
+                self._last["rung_eff"] = self._effective_rung(batch_size if self.min_window is None
+                                                              else self.min_window)
+                level = self._last["rung_eff"] + self._R
+            if self._on_ladder(level):
+                idx = self._sample_fast(batch_size, level)
+            else:  # zeta off the ladder (safeguards off): the reference functions, exactly
+                window = consistency_window(self.drift[:self.size], self.zeta_eff)
+                idx = sample_indices(self.priority[:self.size], window, batch_size, self.rng)
+            if self.beta0 is not None:
+                weights = self._per_weights(idx, level)
+        rec = self.record[idx]
+        self._last["sample_age"] = float(self.n_added - self.added_at[idx].sum() / batch_size)
+        self._last["sample_staleness"] = float(self.n_updates - self.drift_at[idx].sum() / batch_size)
+        agents = lambda name: [rec[:, sl] for sl in self._agent_slices[name]]
+        keys = POLICY_KINDS[self.kind][0]
+        psi = [{k: rec[:, self._agent_slices[k][i]] for k in keys} for i in range(self.n_agents)]
+        f = self._field
+        return Batch(obs=agents("obs"), act=agents("act"), rew=rec[:, f["rew"]], next_obs=agents("next_obs"),
+                     state=rec[:, f["state"]], next_state=rec[:, f["next_state"]],
+                     terminated=rec[:, f["terminated"].start], psi=psi, idx=idx, weights=weights)
+
+    def _move_window(self, level):
+        """Put the window mass at bucket index `level`: add or drop whole buckets' block sums."""
+        if level > self._window_level:
+            self._mass[0] += self._bucket_mass[self._window_level + 1:level + 1].sum(axis=0)
+        else:
+            self._mass[0] -= self._bucket_mass[level + 1:self._window_level + 1].sum(axis=0)
+            np.maximum(self._mass[0], 0.0, out=self._mass[0])  # rounding residue below 0
+        for below, above in zip(self._mass, self._mass[1:]):  # parents summed afresh: no residue
+            n = len(below) // FAN
+            above[:n] = below.reshape(n, FAN).sum(axis=1)
+        self._window_level = level
+
+    def _sample_fast(self, batch_size, level):
+        """Draw rows with P proportional to priority over buckets <= level, top node to row."""
+        if self._window_level != level:
+            self._move_window(level)
+        if not self._count[:level + 1].any():
+            raise ValueError(f"the window at zeta={self._zeta_of(level - self._R):.3g} is empty "
+                             "(min_window and clamp_zeta are off): nothing to sample")
+        top = self._mass[-1]
+        below = np.cumsum(top)
+        u = self.rng.random(batch_size) * below[-1]
+        node = np.minimum(np.searchsorted(below, u, side="right"), len(top) - 1)
+        u -= below[node] - top[node]
+        children = np.arange(FAN)
+        for mass in self._mass[-2::-1]:
+            child, u = _choose(mass[node[:, None] * FAN + children], u)
+            node = node * FAN + child
+        rows = node[:, None] * FAN + children
+        weights = np.where(self.bucket[rows] <= level, self.priority[rows], 0.0)
+        child, u = _choose(weights, u)
+        idx = node * FAN + child
+        # Rounding (or a node whose window mass is only a rounding residue) can land a draw on a
+        # row outside the window; redrawing those keeps the distribution exact.
+        missed = weights.ravel()[np.arange(batch_size) * FAN + child] <= 0
+        if missed.any():
+            idx[missed] = self._sample_fast(int(missed.sum()), level)
+        return idx
+
+    def beta(self):
+        """The PER exponent now: beta0 annealed linearly to 1 over beta_steps samples."""
+        return self.beta0 + (1.0 - self.beta0) * min(1.0, self.n_updates / self.beta_steps)
+
+    def _per_weights(self, idx, level):
+        """w = (N P)^-beta / max w = (p_min / p)^beta, with N, P and p_min over the window."""
+        if self._on_ladder(level):
+            p_min = self._bucket_min[:level + 1].min()
+        else:
+            p_min = self.priority[:self.size][consistency_window(self.drift[:self.size], self.zeta_eff)].min()
+        return ((p_min / self.priority[idx]) ** self.beta()).astype(np.float32)
+
+    # --- logging and checkpoints ----------------------------------------------------------------
+
+    def stats(self):
+        """A dict for logging: the controller, the window, drift, replay age, drift staleness."""
+        nan = float("nan")
+        window = self._window_size(self._last["rung_eff"])
+        stale = self.n_updates - self.drift_at[:self.size]
+        out = dict(size=self.size, zeta=self.zeta if self.windowed else nan,
+                   zeta_eff=self.zeta_eff if self.windowed else nan,
+                   window_size=window, window_frac=window / self.size if self.size else nan,
+                   median_drift=self._last["median_drift"], sample_age=self._last["sample_age"],
+                   sample_drift_staleness=self._last["sample_staleness"],
+                   drift_staleness_mean=float(stale.mean()) if self.size else nan,
+                   drift_staleness_max=int(stale.max()) if self.size else 0)
+        if self.windowed:
+            out.update(clamp_zeta=self.clamp_zeta, clamped=self._last["clamped"], min_window=self.min_window,
+                       widened=self._last["rung_eff"] != self.rung)
+        return out
+
+    def _config(self):
+        return dict(obs_dims=self.obs_dims, act_dims=self.act_dims, state_dim=self.state_dim,
+                    capacity=self.capacity, kind=self.kind, strategy=self.strategy,
+                    zeta_target=self.zeta_target, kappa=self.kappa, alpha=self.alpha, eps=self.eps,
+                    beta0=self.beta0, beta_steps=self.beta_steps, min_window=self.min_window,
+                    clamp_zeta=self.clamp_zeta, refresh_rows=self.refresh_rows, median_rows=self.median_rows)
+
+    _SCALARS = ("size", "ptr", "n_added", "n_updates", "max_priority", "rung", "_refresh_cursor", "_window_level")
+
+    def save(self, path):
+        """Write the whole state to one .npz, atomically: a crash mid-write leaves the old file."""
+        n = self.size
+        arrays = dict(record=self.record[:n], drift=self.drift[:n], added_at=self.added_at[:n],
+                      drift_at=self.drift_at[:n], priority=self.priority[:n], bucket=self.bucket[:n],
+                      count=self._count, bucket_mass=self._bucket_mass)
+        arrays.update({f"mass{l}": m for l, m in enumerate(self._mass)})
+        if self._block_min is not None:
+            arrays.update(block_min=self._block_min, bucket_min=self._bucket_min)
+        meta = dict(config=self._config(), scalars={k: getattr(self, k) for k in self._SCALARS},
+                    last=self._last, bit_generator=type(self.rng.bit_generator).__name__,
+                    rng=self.rng.bit_generator.state)
+        tmp = f"{path}.tmp"
+        with open(tmp, "wb") as f:
+            np.savez(f, meta=np.array(json.dumps(meta)), **arrays)
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path):
+        """Rebuild a buffer written by save(); sampling continues exactly where it stopped."""
+        with np.load(path, allow_pickle=False) as f:
+            meta = json.loads(str(f["meta"]))
+            rng = np.random.Generator(getattr(np.random, meta["bit_generator"])())
+            rng.bit_generator.state = meta["rng"]
+            buf = cls(**meta["config"], seed=rng)
+            n = meta["scalars"]["size"]
+            for name in ("record", "drift", "added_at", "drift_at", "priority", "bucket"):
+                getattr(buf, name)[:n] = f[name]
+            buf._count[:], buf._bucket_mass[:] = f["count"], f["bucket_mass"]
+            for l, m in enumerate(buf._mass):
+                m[:] = f[f"mass{l}"]
+            if buf._block_min is not None:
+                buf._block_min[:], buf._bucket_min[:] = f["block_min"], f["bucket_min"]
+        for k, v in meta["scalars"].items():
+            setattr(buf, k, v)
+        buf._last = meta["last"]
+        return buf
+
+    def nbytes(self):
+        """Bytes held by the buffer's arrays (the float32 `record` is the raw payload)."""
+        arrays = [self.record, self.priority, self.bucket, self.drift, self.added_at, self.drift_at,
+                  self._count, self._bucket_mass, *self._mass]
+        return sum(a.nbytes for a in arrays) + (self._block_min.nbytes if self._block_min is not None else 0)

@@ -1,0 +1,532 @@
+"""Property tests of pcper.py against the maths of the paper (Algorithm 1) and SPEC.md section 4."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from hypothesis.extra import numpy as hnp
+
+import pcper
+from pcper import (ReplayBuffer, adapt_radius, consistency_window, gaussian_kl, l2_drift, policy_drift,
+                   sample_indices, td_priority)
+
+settings.register_profile("repo", deadline=None, derandomize=True, max_examples=60)
+settings.load_profile("repo")
+
+finite = st.floats(-3, 3, allow_nan=False, width=64)
+
+
+def chi2_critical(df, z=3.719):
+    """Upper critical value of chi-square(df) at p = 1e-4 (Wilson-Hilferty approximation)."""
+    return df * (1 - 2 / (9 * df) + z * math.sqrt(2 / (9 * df))) ** 3
+
+
+def assert_draws_follow(draws, probs):
+    """Chi-square goodness of fit of draws (int array) to probs (n,); no draw where probs == 0."""
+    counts = np.bincount(draws, minlength=len(probs))
+    assert counts[probs == 0].sum() == 0, "a row outside the support was drawn"
+    support = probs > 0
+    expected = probs[support] * len(draws)
+    assert expected.min() >= 5, "test design: too few draws per cell"
+    stat = ((counts[support] - expected) ** 2 / expected).sum()
+    assert stat < chi2_critical(support.sum() - 1), f"chi-square {stat:.1f} on {support.sum() - 1} df"
+
+
+# --- the pure functions ----------------------------------------------------------------------
+
+@given(finite, finite, finite, finite)
+def test_kl_matches_closed_form_one_dimension(m0, s0, m1, s1):
+    closed = math.log(math.exp(s1) / math.exp(s0)) + (math.exp(2 * s0) + (m0 - m1) ** 2) / (2 * math.exp(2 * s1)) - 0.5
+    assert gaussian_kl([[m0]], [[s0]], [[m1]], [[s1]])[0] == pytest.approx(closed, rel=1e-9, abs=1e-12)
+
+
+@given(hnp.arrays(np.float64, (4, 3), elements=finite), hnp.arrays(np.float64, (4, 3), elements=finite),
+       hnp.arrays(np.float64, (4, 3), elements=finite), hnp.arrays(np.float64, (4, 3), elements=finite))
+def test_kl_sums_dimensions_and_is_nonnegative(m0, s0, m1, s1):
+    kl = gaussian_kl(m0, s0, m1, s1)
+    assert kl.shape == (4,)
+    assert (kl >= 0).all()
+    per_dim = [gaussian_kl(m0[:, [d]], s0[:, [d]], m1[:, [d]], s1[:, [d]]) for d in range(3)]
+    np.testing.assert_allclose(kl, np.sum(per_dim, axis=0), rtol=1e-12, atol=1e-12)
+
+
+@given(hnp.arrays(np.float64, (5, 2), elements=finite), hnp.arrays(np.float64, (5, 2), elements=finite))
+def test_kl_is_zero_exactly_for_equal_policies(m, s):
+    assert (gaussian_kl(m, s, m, s) == 0).all()
+
+
+@given(hnp.arrays(np.float64, (5, 2), elements=finite), hnp.arrays(np.float64, (5, 2), elements=finite),
+       st.floats(1e-3, 1), st.booleans())
+def test_kl_is_positive_when_policies_differ(m, s, shift, in_mean):
+    m1, s1 = (m + shift, s) if in_mean else (m, s + shift)
+    assert (gaussian_kl(m, s, m1, s1) > 0).all()
+
+
+def test_kl_matches_monte_carlo():
+    rng = np.random.default_rng(0)
+    m0, s0, m1, s1 = np.array([0.3, -1.0]), np.array([-0.5, 0.2]), np.array([0.0, -0.4]), np.array([0.1, -0.3])
+    x = m0 + np.exp(s0) * rng.standard_normal((400_000, 2))
+    log_ratio = (-0.5 * ((x - m0) / np.exp(s0)) ** 2 - s0 + 0.5 * ((x - m1) / np.exp(s1)) ** 2 + s1).sum(axis=1)
+    standard_error = log_ratio.std() / math.sqrt(len(x))
+    assert abs(gaussian_kl(m0[None], s0[None], m1[None], s1[None])[0] - log_ratio.mean()) < 4 * standard_error
+
+
+@given(hnp.arrays(np.float64, (3, 4), elements=finite), hnp.arrays(np.float64, (3, 4), elements=finite))
+def test_l2_drift_is_euclidean_distance(a, b):
+    expected = [math.dist(x, y) for x, y in zip(a, b)]
+    np.testing.assert_allclose(l2_drift(a, b), expected, rtol=1e-12, atol=1e-12)
+
+
+def test_policy_drift_is_mean_over_agents():
+    rng = np.random.default_rng(1)
+    old = [dict(mean=rng.normal(size=(6, d)), log_std=rng.normal(size=(6, d)) * 0.3) for d in (3, 1, 3)]
+    new = [dict(mean=rng.normal(size=(6, d)), log_std=rng.normal(size=(6, d)) * 0.3) for d in (3, 1, 3)]
+    expected = np.mean([gaussian_kl(o["mean"], o["log_std"], n["mean"], n["log_std"]) for o, n in zip(old, new)], axis=0)
+    np.testing.assert_allclose(policy_drift(old, new, "gaussian"), expected)
+    mus_old, mus_new = [dict(mu=o["mean"]) for o in old], [dict(mu=n["mean"]) for n in new]
+    expected = np.mean([l2_drift(o["mu"], n["mu"]) for o, n in zip(mus_old, mus_new)], axis=0)
+    np.testing.assert_allclose(policy_drift(mus_old, mus_new, "deterministic"), expected)
+    with pytest.raises(ValueError, match="kind"):
+        policy_drift(old, new, "beta")
+
+
+@given(st.floats(1e-6, 10), st.floats(1e-4, 1), st.floats(1.01, 10), st.floats(0, 100))
+def test_controller_three_cases(zeta, target, kappa, median):
+    new = adapt_radius(zeta, median, target, kappa)
+    if median > 1.5 * target:
+        assert new == zeta * kappa
+    elif median < 0.5 * target:
+        assert new == zeta / kappa
+    else:
+        assert new == zeta
+
+
+def test_controller_boundaries_leave_zeta_unchanged():
+    assert adapt_radius(0.1, 1.5 * 0.04, 0.04, 3) == 0.1
+    assert adapt_radius(0.1, 0.5 * 0.04, 0.04, 3) == 0.1
+
+
+@given(hnp.arrays(np.float32, 50, elements=st.floats(0, 5, width=32)), st.floats(0, 5))
+def test_window_is_exact_threshold(drift, zeta):
+    window = consistency_window(drift, zeta)
+    assert [bool(w) for w in window] == [float(d) <= zeta for d in drift]
+    assert consistency_window(np.array([0.5], np.float32), 0.5)[0]  # C = zeta is inside
+
+
+@given(hnp.arrays(np.float64, 20, elements=st.floats(0, 100)), st.floats(0, 2), st.floats(1e-8, 1))
+def test_td_priority_formula(td, alpha, eps):
+    np.testing.assert_allclose(td_priority(td, alpha, eps), [(d + eps) ** alpha for d in td], rtol=1e-12)
+
+
+def test_sampling_matches_priorities_chi_square():
+    rng = np.random.default_rng(2)
+    priority, window = rng.uniform(0.1, 3, 40), rng.random(40) < 0.6
+    draws = sample_indices(priority, window, 100_000, rng)
+    assert_draws_follow(draws, np.where(window, priority, 0) / priority[window].sum())
+
+
+def test_sampling_empty_window_raises():
+    with pytest.raises(ValueError, match="window"):
+        sample_indices(np.ones(5), np.zeros(5, bool), 3, np.random.default_rng(0))
+
+
+# --- the buffer ------------------------------------------------------------------------------
+
+def transitions(n, obs_dims=(4, 2), act_dims=(2, 1), state_dim=5, rng=None, kind="gaussian", mu=None):
+    """n random transitions for add(), as keyword arguments."""
+    rng = rng or np.random.default_rng(0)
+    f = lambda *shape: rng.standard_normal((n, *shape)).astype(np.float32)
+    if kind == "gaussian":
+        psi = [dict(mean=f(d) if mu is None else np.full((n, d), mu, np.float32),
+                    log_std=f(d) * 0.1 - 1, u=f(d)) for d in act_dims]
+    else:
+        psi = [dict(mu=f(d) if mu is None else np.full((n, d), mu, np.float32)) for d in act_dims]
+    return dict(obs=[f(d) for d in obs_dims], act=[np.tanh(f(d)) for d in act_dims], rew=f(len(obs_dims)),
+                next_obs=[f(d) for d in obs_dims], state=f(state_dim), next_state=f(state_dim),
+                terminated=rng.random(n) < 0.1, psi=psi)
+
+
+def buffer_with(drift, td, strategy="pcper", capacity=None, **kw):
+    """A one-agent deterministic buffer whose rows have exactly the given drift and TD error."""
+    n = len(drift)
+    buf = ReplayBuffer([3], [1], 2, capacity or n, kind="deterministic", strategy=strategy, seed=0, **kw)
+    buf.add(**transitions(n, (3,), (1,), 2, kind="deterministic", mu=0.0))
+    buf.update(np.arange(n), td_error=td, psi_new=[dict(mu=np.asarray(drift, np.float32)[:, None])])
+    return buf
+
+
+def window_probs(buf):
+    """P(row) by the paper's formula, from the buffer's stored drift, priority and radius."""
+    n = buf.size
+    window = consistency_window(buf.drift[:n], buf.zeta_eff) if buf.windowed else np.ones(n, bool)
+    weight = np.where(window, buf.priority[:n].astype(np.float64), 0.0)
+    return weight / weight.sum()
+
+
+def draw_many(buf, batches, batch_size=128):
+    return np.concatenate([buf.sample(batch_size).idx for _ in range(batches)])
+
+
+@pytest.mark.parametrize("strategy", ["pcper", "pc", "per"])
+def test_fast_sampler_matches_sample_indices_distribution(strategy):
+    # 40,000 rows: the sampler's hierarchy has two levels. The window holds ~300 scattered rows.
+    rng = np.random.default_rng(3)
+    n = 40_000
+    drift = np.where(rng.random(n) < 0.0075, rng.uniform(0, 0.1, n), rng.uniform(1, 9, n))
+    td = rng.uniform(0.2, 3.0, n)  # priorities within 5x of each other: every cell gets draws
+    buf = buffer_with(drift, td, strategy, zeta_target=0.04, min_window=0, clamp_zeta=False)
+    if strategy == "per":
+        small = drift < 0.5  # the whole buffer is eligible: test the distribution on a subset of cells
+        draws = draw_many(buf, 60)
+        probs = window_probs(buf)
+        assert np.isclose(probs.sum(), 1)
+        counts = np.bincount(draws, minlength=n)
+        expected = np.array([probs[~small].sum(), probs[small].sum()]) * len(draws)
+        stat = ((np.array([counts[~small].sum(), counts[small].sum()]) - expected) ** 2 / expected).sum()
+        assert stat < chi2_critical(1)
+        return
+    buf.rung = 1  # zeta = 0.12: the window is the rows with drift <= 0.12
+    draws = draw_many(buf, 800)
+    probs = window_probs(buf)
+    assert buf.zeta_eff == pytest.approx(0.12) and (probs > 0).sum() == (drift <= buf.zeta_eff).sum()
+    assert_draws_follow(draws, probs)
+    if strategy == "pc":  # uniform inside the window
+        assert np.allclose(probs[probs > 0], 1 / (probs > 0).sum())
+
+
+def test_fast_sampler_stays_exact_as_zeta_moves_and_rows_change():
+    rng = np.random.default_rng(4)
+    n = 40_000
+    # 2% of rows with drift in [1e-4, 0.1], the rest in [1, 10]
+    drift = np.where(rng.random(n) < 0.02, 10 ** rng.uniform(-4, -1, n), 10 ** rng.uniform(0, 1, n))
+    buf = buffer_with(drift, rng.exponential(1.0, n), zeta_target=0.04, min_window=0, clamp_zeta=False)
+    for rung in (3, -4, 0, 2, -1):  # move the window up and down the ladder, updating rows between
+        buf.rung = rung
+        batch = buf.sample(128)
+        buf.update(batch.idx, td_error=rng.exponential(1.0, 128),
+                   psi_new=[dict(mu=(batch.psi[0]["mu"] + rng.uniform(-0.05, 0.05, (128, 1))).astype(np.float32))])
+    buf.rung = -3  # zeta = 0.04 / 27: a few hundred rows
+    draws = draw_many(buf, 300)
+    probs = window_probs(buf)  # after sampling: zeta_eff is the radius the last sample used
+    assert 100 < (probs > 0).sum() < 1500
+    # aggregate the window into 20 cells of equal expected mass so the test has power
+    order = np.argsort(np.where(probs > 0, np.cumsum(probs), np.inf))
+    support = order[:(probs > 0).sum()]
+    cell = np.zeros(n, int)
+    cell[support] = np.minimum((np.cumsum(probs[support]) * 20).astype(int), 19)
+    assert (probs[draws] > 0).all(), "a row outside the window was drawn"
+    counts = np.bincount(cell[draws], minlength=20)
+    expected = np.bincount(cell[support], weights=probs[support], minlength=20) * len(draws)
+    assert ((counts - expected) ** 2 / expected).sum() < chi2_critical(19)
+
+
+def test_off_ladder_radius_uses_reference_path():
+    drift = np.array([0.0, 1e-30, 1e-25, 5.0, 7.0], np.float32)
+    buf = buffer_with(drift, np.ones(5), min_window=0, clamp_zeta=False)
+    buf.rung = -60  # zeta ~ 1e-30: far below the ladder
+    draws = draw_many(buf, 20, 4)
+    assert set(draws) <= {0, 1}
+
+
+def test_radius_controller_follows_median():
+    buf = buffer_with(np.full(101, 0.1), np.ones(101), zeta_target=0.04)  # median 0.1 > 1.5 * 0.04
+    assert buf.update_radius() == pytest.approx(0.12)
+    buf = buffer_with(np.full(101, 0.01), np.ones(101), zeta_target=0.04, clamp_zeta=False)
+    assert buf.update_radius() == pytest.approx(0.04 / 3)
+    buf = buffer_with(np.full(101, 0.04), np.ones(101), zeta_target=0.04)
+    assert buf.update_radius() == pytest.approx(0.04)
+    assert buf.stats()["median_drift"] == pytest.approx(0.04)
+
+
+def test_median_over_large_buffer_uses_subset():
+    rng = np.random.default_rng(5)
+    drift = rng.uniform(0, 1, 20_000)
+    buf = buffer_with(drift, np.ones(20_000), median_rows=1001)
+    buf.update_radius()
+    assert abs(buf.stats()["median_drift"] - 0.5) < 0.05
+
+
+def test_clamp_keeps_zeta_where_it_changes_the_window():
+    drift = np.linspace(0.3, 0.5, 51)  # median 0.4 > 1.5 * target: the bare rule grows zeta forever
+    buf = buffer_with(drift, np.ones(51), zeta_target=0.04)
+    for _ in range(20):
+        buf.update_radius()
+    top = buf.ladder[np.searchsorted(buf.ladder, drift.max())]  # the rung that just holds every row
+    assert buf.zeta == pytest.approx(top) and buf.stats()["clamped"]
+    bare = buffer_with(drift, np.ones(51), zeta_target=0.04, clamp_zeta=False)
+    for _ in range(20):
+        bare.update_radius()
+    assert bare.zeta == pytest.approx(0.04 * 3 ** 20)
+    assert draw_many(bare, 5, 10).max() < 51  # off the ladder, still sampling all 51 rows
+
+
+def test_min_window_widens_to_lowest_drift_rows():
+    drift = np.arange(1, 201) / 100.0  # 0.01 .. 2.0
+    buf = buffer_with(drift, np.ones(200), zeta_target=0.04, min_window=30, clamp_zeta=False)
+    buf.rung = -2  # zeta = 0.0044: no row inside
+    draws = draw_many(buf, 20)
+    s = buf.stats()
+    assert s["widened"] and s["window_size"] >= 30 and s["zeta_eff"] > buf.zeta
+    # the widened window is the lowest-drift rows, and the lowest rung that holds 30 of them
+    stored = buf.drift[:200]
+    assert s["window_size"] == consistency_window(stored, s["zeta_eff"]).sum()
+    assert consistency_window(stored, s["zeta_eff"] / 3).sum() < 30
+    assert consistency_window(stored[draws], s["zeta_eff"]).all()
+    bare = buffer_with(drift, np.ones(200), zeta_target=0.04, min_window=0, clamp_zeta=False)
+    bare.rung = -2
+    with pytest.raises(ValueError, match="window"):
+        bare.sample(8)
+
+
+def test_ring_overwrite_and_new_row_priority():
+    buf = ReplayBuffer([4, 2], [2, 1], 5, capacity=5, strategy="pcper", seed=0)
+    first = transitions(5)
+    buf.add(**first)
+    buf.update(np.arange(5), td_error=np.array([0.5, 3.0, 1.0, 0.0, 0.2]))
+    assert buf.max_priority == pytest.approx((3.0 + 1e-6) ** 0.6, rel=1e-6)
+    second = transitions(2, rng=np.random.default_rng(9))
+    rows = buf.add(**second)
+    assert list(rows) == [0, 1] and buf.size == 5 and buf.ptr == 2
+    np.testing.assert_array_equal(buf.record[0, buf._field["state"]], second["state"][0])
+    np.testing.assert_array_equal(buf.record[2, buf._field["state"]], first["state"][2])
+    assert buf.priority[0] == pytest.approx(buf.max_priority) and buf.drift[0] == 0
+
+
+def test_batch_holds_what_was_added():
+    data = transitions(7, rng=np.random.default_rng(10))
+    buf = ReplayBuffer([4, 2], [2, 1], 5, capacity=10, strategy="uniform", seed=0)
+    buf.add(**data)
+    b = buf.sample(7)
+    for j, row in enumerate(b.idx):
+        for i in range(2):
+            np.testing.assert_array_equal(b.obs[i][j], data["obs"][i][row])
+            np.testing.assert_array_equal(b.next_obs[i][j], data["next_obs"][i][row])
+            np.testing.assert_array_equal(b.act[i][j], data["act"][i][row])
+            for k in ("mean", "log_std", "u"):
+                np.testing.assert_array_equal(b.psi[i][k][j], data["psi"][i][k][row])
+        np.testing.assert_array_equal(b.rew[j], data["rew"][row])
+        np.testing.assert_array_equal(b.state[j], data["state"][row])
+        assert b.terminated[j] == data["terminated"][row]
+    assert (b.weights == 1).all()
+
+
+def test_single_transition_add():
+    buf = ReplayBuffer([4, 2], [2, 1], 5, capacity=10, seed=0)
+    one = {k: ([x[0] for x in v] if isinstance(v, list) and not isinstance(v[0], dict) else v)
+           for k, v in transitions(1).items()}
+    one["psi"] = [{k: x[0] for k, x in p.items()} for p in one["psi"]]
+    one.update(rew=one["rew"][0], state=one["state"][0], next_state=one["next_state"][0],
+               terminated=bool(one["terminated"][0]))
+    assert list(buf.add(**one)) == [0] and buf.size == 1
+
+
+def test_vectorised_drift_equals_policy_drift_with_unequal_action_sizes():
+    rng = np.random.default_rng(11)
+    buf = ReplayBuffer([4, 2, 3], [3, 1, 3], 5, capacity=50, seed=0)
+    data = transitions(50, (4, 2, 3), (3, 1, 3), rng=rng)
+    buf.add(**data)
+    idx = rng.integers(0, 50, 20)
+    new = [dict(mean=rng.normal(size=(20, d)), log_std=rng.normal(size=(20, d)) * 0.2) for d in (3, 1, 3)]
+    old = [{k: p[k][idx] for k in ("mean", "log_std")} for p in data["psi"]]
+    np.testing.assert_allclose(buf.update_drift(idx, new), policy_drift(old, new, "gaussian"), rtol=1e-5)
+
+
+def test_strict_window_flags_rows_that_drifted_out():
+    buf = buffer_with(np.zeros(40), np.ones(40), zeta_target=0.04, min_window=0)
+    batch = buf.sample(40)
+    fresh = np.where(np.arange(40) % 2 == 0, 0.01, 0.5).astype(np.float32)[batch.idx]
+    ok = buf.consistent(batch.idx, [dict(mu=fresh[:, None])])
+    np.testing.assert_array_equal(ok, fresh <= buf.zeta_eff)
+    np.testing.assert_allclose(buf.drift[batch.idx], fresh)  # the cache is refreshed
+
+
+def test_refresh_drift_round_robin_and_all():
+    buf = buffer_with(np.zeros(10), np.ones(10), refresh_rows=4)
+    psi_fn = lambda agent, obs: dict(mu=np.full((len(obs), 1), 0.25, np.float32))
+    buf.refresh_drift(psi_fn)
+    assert (buf.drift[:4] == 0.25).all() and (buf.drift[4:] == 0).all()
+    buf.refresh_drift(psi_fn)
+    buf.refresh_drift(psi_fn)  # wraps: rows 8, 9, 0, 1
+    assert (buf.drift == 0.25).all()
+    buf.refresh_rows = "all"
+    buf.refresh_drift(lambda agent, obs: dict(mu=np.full((len(obs), 1), 0.5, np.float32)))
+    assert (buf.drift == 0.5).all() and buf.stats()["drift_staleness_max"] == 0
+
+
+def test_toy_policy_drift_window_holds_closest_rows():
+    """A policy whose mean moves steadily: the window keeps the rows collected most recently."""
+    buf = ReplayBuffer([2], [1], 2, capacity=500, kind="gaussian", strategy="pcper", zeta_target=0.04,
+                       refresh_rows="all", seed=0)
+    theta = lambda t: 0.0005 * t  # the policy mean at step t; log_std fixed at 0: KL = (dtheta)^2 / 2
+    for t in range(500):
+        one = transitions(1, (2,), (1,), 2, rng=np.random.default_rng(t))
+        one["psi"] = [dict(mean=np.full((1, 1), theta(t), np.float32), log_std=np.zeros((1, 1), np.float32),
+                           u=np.zeros((1, 1), np.float32))]
+        buf.add(**one)
+    now = theta(500)
+    buf.refresh_drift(lambda agent, obs: dict(mean=np.full((len(obs), 1), now), log_std=np.zeros((len(obs), 1))))
+    for _ in range(30):
+        buf.update_radius()
+        draws = buf.sample(64).idx
+    closeness = np.abs(theta(np.arange(500)) - now)
+    inside = consistency_window(buf.drift[:500], buf.zeta_eff)
+    assert 0 < inside.sum() < 500
+    assert closeness[inside].max() < closeness[~inside].min()  # the window is the closest rows
+    assert inside[draws].all()
+
+
+def test_checkpoint_round_trip_continues_exactly(tmp_path):
+    rng = np.random.default_rng(12)
+    buf = ReplayBuffer([4, 2], [2, 1], 5, capacity=3000, strategy="pcper", beta0=0.4, seed=7)
+    buf.add(**transitions(2500, rng=rng))
+
+    def step(b, r):
+        b.update_radius()
+        batch = b.sample(32)
+        b.update(batch.idx, td_error=r.exponential(1, 32),
+                 psi_new=[dict(mean=p["mean"] + r.normal(0, 0.1, p["mean"].shape), log_std=p["log_std"]) for p in batch.psi])
+        return batch
+
+    for _ in range(20):
+        step(buf, rng)
+    buf.save(tmp_path / "buf.npz")
+    loaded = ReplayBuffer.load(tmp_path / "buf.npz")
+    r1, r2 = np.random.default_rng(13), np.random.default_rng(13)
+    for _ in range(10):
+        a, b = step(buf, r1), step(loaded, r2)
+        np.testing.assert_array_equal(a.idx, b.idx)
+        np.testing.assert_array_equal(a.weights, b.weights)
+    assert buf.stats() == loaded.stats()
+    assert not (tmp_path / "buf.npz.tmp").exists()
+
+
+def test_per_weights_match_formula_on_window():
+    rng = np.random.default_rng(14)
+    drift = np.where(np.arange(300) < 150, 0.01, 2.0)
+    buf = buffer_with(drift, rng.exponential(1.0, 300), zeta_target=0.04, beta0=0.4, beta_steps=100)
+    batch = buf.sample(64)
+    beta = 0.4 + 0.6 * 1 / 100  # one sample call so far
+    probs = window_probs(buf)
+    inside = probs > 0
+    w = (inside.sum() * probs[inside]) ** -beta
+    expected = (inside.sum() * probs[batch.idx]) ** -beta / w.max()
+    np.testing.assert_allclose(batch.weights, expected, rtol=1e-5)
+    per = buffer_with(drift, rng.exponential(1.0, 300), strategy="per", beta0=0.4, beta_steps=100)
+    batch = per.sample(64)
+    probs = window_probs(per)
+    w = (300 * probs) ** -beta
+    np.testing.assert_allclose(batch.weights, w[batch.idx] / w.max(), rtol=1e-5)
+
+
+def test_duplicate_rows_keep_last_td_error():
+    buf = buffer_with(np.zeros(4), np.ones(4))
+    buf.update_priorities(np.array([2, 1, 2]), np.array([5.0, 1.0, 0.25]))
+    assert buf.priority[2] == pytest.approx((0.25 + 1e-6) ** 0.6, rel=1e-6)
+    probs = window_probs(buf)
+    assert_draws_follow(draw_many(buf, 3000, 4), probs)
+
+
+def test_stats_report_window_and_ages():
+    buf = buffer_with(np.array([0.01] * 60 + [1.0] * 40), np.ones(100), zeta_target=0.04, min_window=0)
+    buf.sample(10)
+    s = buf.stats()
+    assert s["window_size"] == 60 and s["window_frac"] == pytest.approx(0.6)
+    assert s["zeta"] == s["zeta_eff"] == pytest.approx(0.04)
+    assert s["sample_age"] > 0 and s["drift_staleness_max"] == 1
+    for key in ("median_drift", "sample_drift_staleness", "drift_staleness_mean", "clamped", "widened"):
+        assert key in s
+
+
+def test_memory_stays_near_payload():
+    buf = ReplayBuffer([18] * 3, [5] * 3, 54, capacity=100_000)
+    assert buf.nbytes() / buf.record.nbytes < 1.3
+
+
+# --- bad input -------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(strategy="prioritized"), "strategy must be one of"),
+    (dict(kind="beta"), "kind must be one of"),
+    (dict(kappa=1.0), "kappa"),
+    (dict(kappa=0.5), "kappa"),
+    (dict(alpha=-0.1), "alpha"),
+    (dict(eps=0.0), "eps"),
+    (dict(zeta_target=-1.0), "zeta_target"),
+    (dict(capacity=0), "capacity"),
+    (dict(beta0=1.5), "beta0"),
+    (dict(refresh_rows="some"), "refresh_rows"),
+    (dict(min_window=-1), "min_window"),
+])
+def test_bad_constructor_arguments(kwargs, match):
+    args = dict(obs_dims=[4, 2], act_dims=[2, 1], state_dim=5, capacity=10) | kwargs
+    with pytest.raises(ValueError, match=match):
+        ReplayBuffer(**args)
+
+
+def test_agent_count_mismatch_in_sizes():
+    with pytest.raises(ValueError, match="obs_dims and act_dims"):
+        ReplayBuffer([4, 2], [2], 5, 10)
+
+
+@pytest.mark.parametrize("field, bad, match", [
+    ("obs", lambda d: d["obs"][:1], r"obs must be a list of 2"),
+    ("obs", lambda d: [d["obs"][0][:, :3], d["obs"][1]], r"obs\[0\] must have shape \(6, 4\)"),
+    ("act", lambda d: [d["act"][0], d["act"][1][:5]], r"act\[1\] must have shape"),
+    ("rew", lambda d: np.where(np.arange(2) == 1, np.nan, d["rew"]), "rew contains NaN"),
+    ("rew", lambda d: d["rew"][:, :1], r"rew must have shape \(6, 2\)"),
+    ("state", lambda d: d["state"][:, :, None], "state must have shape"),
+    ("next_state", lambda d: np.full_like(d["next_state"], np.inf), "next_state contains NaN or inf"),
+    ("terminated", lambda d: np.full(6, 0.5), "terminated"),
+    ("psi", lambda d: [dict(mean=d["psi"][0]["mean"], log_std=d["psi"][0]["log_std"]), d["psi"][1]], "missing"),
+    ("psi", lambda d: [dict(d["psi"][0], u=d["psi"][0]["u"] * np.nan), d["psi"][1]], "psi.*contains NaN"),
+])
+def test_add_rejects_bad_batch_and_writes_nothing(field, bad, match):
+    buf = ReplayBuffer([4, 2], [2, 1], 5, capacity=10, seed=0)
+    buf.add(**transitions(3))
+    before = (buf.record.copy(), buf.size, buf.ptr, buf.priority.copy(), buf._count.copy())
+    data = transitions(6, rng=np.random.default_rng(1))
+    data[field] = bad(data)
+    with pytest.raises(ValueError, match=match):
+        buf.add(**data)
+    after = (buf.record, buf.size, buf.ptr, buf.priority, buf._count)
+    for x, y in zip(before, after):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_add_more_rows_than_capacity():
+    buf = ReplayBuffer([4, 2], [2, 1], 5, capacity=4)
+    with pytest.raises(ValueError, match="capacity 4"):
+        buf.add(**transitions(5))
+
+
+def test_bad_sample_and_update_arguments():
+    buf = buffer_with(np.zeros(10), np.ones(10))
+    with pytest.raises(ValueError, match="batch_size=11 rows: the buffer holds 10"):
+        buf.sample(11)
+    with pytest.raises(ValueError, match="batch_size"):
+        buf.sample(0)
+    with pytest.raises(ValueError, match="td_error contains NaN"):
+        buf.update_priorities(np.arange(3), np.array([1.0, np.nan, 1.0]))
+    with pytest.raises(ValueError, match="non-negative"):
+        buf.update_priorities(np.arange(3), np.array([1.0, -1.0, 1.0]))
+    with pytest.raises(ValueError, match="td_error must have shape"):
+        buf.update_priorities(np.arange(3), np.ones(4))
+    with pytest.raises(ValueError, match=r"idx must lie in \[0, 10\)"):
+        buf.update_priorities(np.array([3, 10]), np.ones(2))
+    with pytest.raises(ValueError, match="idx must be a 1-d integer array"):
+        buf.update_priorities(np.array([0.5]), np.ones(1))
+    with pytest.raises(ValueError, match=r"psi_new.*contains NaN"):
+        buf.update_drift(np.arange(2), [dict(mu=np.array([[np.nan], [0.0]]))])
+    with pytest.raises(ValueError, match=r"psi_new\[0\] must be a dict with keys \['mu'\]"):
+        buf.update_drift(np.arange(2), [dict(mean=np.zeros((2, 1)))])
+    assert buf.size == 10 and not np.isnan(buf.drift).any()
+
+
+def test_module_imports_only_numpy_and_stdlib():
+    import ast
+    import sys
+    tree = ast.parse(open(pcper.__file__).read())
+    names = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    names |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    assert names - {"numpy"} <= set(sys.stdlib_module_names), names
