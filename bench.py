@@ -4,7 +4,8 @@
     python bench.py --quick    # 1e4 rows, few iterations: a smoke run
 
 One `pcper` (or `per`) iteration is what a learner pays per update: the controller step,
-sample(128), update_priorities and update_drift on the 128 sampled rows. `uniform` is sample(128).
+sample(128), and update(idx, td_error, psi_new) (update_priorities and update_drift in one call) on
+the 128 sampled rows. `uniform` is sample(128) alone.
 """
 
 import argparse
@@ -37,22 +38,32 @@ def filled_buffer(strategy, rows, seed=0):
 
 
 def time_loop(buf, iters, full):
-    """Median seconds of one iteration (full: controller + sample + both updates; else sample)."""
+    """Median seconds of one iteration, and of its phases (full: controller + sample + update)."""
     rng = np.random.default_rng(1)
     td = rng.exponential(1.0, (16, BATCH))
     noise = rng.standard_normal((16, AGENTS, BATCH, ACT)).astype(np.float32) * 0.05
-    times = []
+    phases = {"controller": [], "sample": [], "update": [], "total": []}
     for t in range(iters):
         start = time.perf_counter()
         if full:
             buf.update_radius()
+        sampled = time.perf_counter()
         batch = buf.sample(BATCH)
-        if full:
-            buf.update_priorities(batch.idx, td[t % 16])
-            buf.update_drift(batch.idx, [dict(mean=p["mean"] + noise[t % 16, i], log_std=p["log_std"])
-                                         for i, p in enumerate(batch.psi)])
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
+        updated = time.perf_counter()
+        if full:  # update_priorities and update_drift in one call, as a learner makes it
+            psi_new = [dict(mean=p["mean"] + noise[t % 16, i], log_std=p["log_std"]) for i, p in enumerate(batch.psi)]
+            updated = time.perf_counter()
+            buf.update(batch.idx, td_error=td[t % 16], psi_new=psi_new)
+        end = time.perf_counter()
+        for name, seconds in zip(phases, (sampled - start, updated - sampled, end - updated, end - start)):
+            phases[name].append(seconds)
+    return {name: float(np.median(v)) for name, v in phases.items()}
+
+
+def buf_gb(rows):
+    """The raw float32 payload of a Simple Spread row, times rows, in GB."""
+    width = 2 * AGENTS * OBS + AGENTS * ACT + AGENTS + 2 * STATE + 1 + 3 * AGENTS * ACT
+    return rows * width * 4 / 1e9
 
 
 def main():
@@ -71,13 +82,15 @@ def main():
             if strategy == "pcper":
                 s = buf.stats()
                 memory = buf.nbytes() / buf.record.nbytes
+            del buf
         for strategy, label in (("uniform", "uniform sample(128)"), ("per", "per iteration"),
                                 ("pcper", "pcper iteration")):
-            print(f"{rows:>9} {label:<28} {results[strategy] * 1e6:>10.1f} "
-                  f"{results[strategy] / results['uniform']:>10.2f}")
+            total = results[strategy]["total"]
+            print(f"{rows:>9} {label:<28} {total * 1e6:>10.1f} {total / results['uniform']['total']:>10.2f}")
+        parts = ", ".join(f"{k} {results['pcper'][k] * 1e6:.0f}" for k in ("controller", "sample", "update"))
+        print(f"{rows:>9} pcper phases (median us): {parts}")
         print(f"{rows:>9} pcper: zeta={s['zeta']:.3g} window={s['window_frac']:.2f} "
-              f"memory={memory:.3f}x the float32 payload")
-
+              f"memory={memory:.3f}x the float32 payload ({buf_gb(rows):.2f} GB)")
 
 if __name__ == "__main__":
     main()

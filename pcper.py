@@ -174,20 +174,22 @@ def _check_finite(name, x):
         raise ValueError(f"{name} contains NaN or inf")
 
 
-_BEFORE = np.triu(np.ones((FAN, FAN)), 1)  # weights @ _BEFORE: the mass of the children before each
+_UP_TO = np.triu(np.ones((FAN, FAN)))  # weights @ _UP_TO: each child's mass plus its elders'
 
 
 def _choose(weights, u):
     """One descent step per draw: weights (B, FAN) of the children, u (B,) in [0, their sum).
 
     Returns the child (B,) whose mass interval holds u, clipped to FAN - 1 when rounding puts u past
-    the end, and u relative to that child (B,). A matmul gives the prefix sums: it is several times
-    faster than cumsum along a short axis.
+    the end, u relative to that child (B,), and the child's weight (B,). A matmul gives the prefix
+    sums: several times faster than cumsum along a short axis.
     """
-    before = weights @ _BEFORE
-    child = np.count_nonzero(before + weights <= u[:, None], axis=1)
+    up_to = weights @ _UP_TO
+    child = np.add.reduce(up_to <= u[:, None], axis=1, dtype=np.intp)
     np.minimum(child, FAN - 1, out=child)
-    return child, u - before.ravel()[np.arange(len(u)) * FAN + child]
+    flat = np.arange(len(u)) * FAN + child
+    own = weights.ravel()[flat]
+    return child, u - (up_to.ravel()[flat] - own), own
 
 
 class ReplayBuffer:
@@ -260,6 +262,8 @@ class ReplayBuffer:
             self._field[name] = slice(start, start + width)
             start += width
         self.record = np.zeros((self.capacity, start), np.float32)
+        keys = POLICY_KINDS[kind][0]  # the snapshot fields are the record's last, side by side
+        self._psi_columns = slice(self._field[keys[0]].start, self._field[keys[-1]].stop)
         self._act_starts = np.cumsum([0] + self.act_dims[:-1])
         # per-agent column slices of each per-agent field, for handing out batch views
         self._agent_slices = {}
@@ -287,7 +291,8 @@ class ReplayBuffer:
         while sizes[-1] > TOP:
             sizes.append(-(-sizes[-1] // FAN))
         self._mass = [np.zeros(sizes[l + 1] * FAN if l + 1 < len(sizes) else sizes[l]) for l in range(len(sizes))]
-        self._bucket_mass = np.zeros((self._n_buckets + 1, len(self._mass[0])))
+        # per block and bucket, block-major: a row's old and new bucket share cache lines
+        self._bucket_mass = np.zeros((len(self._mass[0]), self._n_buckets + 1))
         self._window_level = self._R if self.windowed else 0  # the bucket index the window mass is at
         # PER weights' normaliser needs the window's minimum priority: per bucket and block, exact.
         self._block_min = np.full((self._n_buckets + 1, n_blocks), np.inf) if beta0 is not None else None
@@ -297,8 +302,8 @@ class ReplayBuffer:
         self.max_priority = 1.0
         self.rung = 0  # zeta_t = zeta_0 kappa^rung
         self._refresh_cursor = 0
-        self._last = dict(median_drift=float("nan"), rung_eff=0, clamped=False,
-                          sample_age=float("nan"), sample_staleness=float("nan"))
+        self._last = dict(median_drift=float("nan"), rung_eff=0, clamped=False)
+        self._sampled = np.zeros(0, np.int64)
 
     # --- the ladder -----------------------------------------------------------------------------
 
@@ -431,7 +436,7 @@ class ReplayBuffer:
         old_bucket, old_p = self.bucket[rows], self.priority[rows].astype(np.float64)
         new_p, blocks = priority.astype(np.float64), rows // FAN
         both = np.concatenate([old_bucket, bucket])
-        np.add.at(self._bucket_mass, (both, np.concatenate([blocks, blocks])), np.concatenate([-old_p, new_p]))
+        np.add.at(self._bucket_mass, (np.concatenate([blocks, blocks]), both), np.concatenate([-old_p, new_p]))
         if (old_bucket != bucket).any():
             self._count -= np.bincount(old_bucket, minlength=len(self._count))
             self._count += np.bincount(bucket, minlength=len(self._count))
@@ -492,8 +497,9 @@ class ReplayBuffer:
 
     def _drift(self, idx, new):
         """C(tau) of rows idx against new {key: (n, sum act_dims)}: all agents in one pass. (n,)"""
-        old = self.record[idx]
-        f = self._field
+        old = self.record[idx, self._psi_columns]  # only the snapshot: a fraction of the row
+        f = {k: slice(sl.start - self._psi_columns.start, sl.stop - self._psi_columns.start)
+             for k, sl in self._field.items() if k in POLICY_KINDS[self.kind][0]}
         if self.kind == "gaussian":
             terms = _kl_terms(old[:, f["mean"]], old[:, f["log_std"]], new["mean"], new["log_std"])
             per_agent = np.maximum(np.add.reduceat(terms, self._act_starts, axis=1), 0.0)
@@ -555,7 +561,8 @@ class ReplayBuffer:
         if not self.windowed:
             return self.zeta
         # Algorithm 1 moves zeta by one factor of kappa: one rung of the ladder.
-        self.rung += int(np.sign(adapt_radius(self.zeta, median, self.zeta_target, self.kappa) - self.zeta))
+        moved = adapt_radius(self.zeta, median, self.zeta_target, self.kappa)
+        self.rung += (moved > self.zeta) - (moved < self.zeta)
         if self.clamp_zeta:
             held = np.flatnonzero(self._count[:self._n_buckets])
             low = int(held[0]) - self._R
@@ -573,10 +580,9 @@ class ReplayBuffer:
             return self.rung
         i = self.rung + self._R
         if 0 <= i < len(self.ladder):
-            held = np.cumsum(self._count[:len(self.ladder)])
-            if held[i] >= m:
+            if self._count[:i + 1].sum() >= m:
                 return self.rung
-            j = int(np.searchsorted(held, m))  # the first bucket at which the window holds m rows
+            j = int(np.searchsorted(np.cumsum(self._count[:len(self.ladder)]), m))  # the first bucket at which the window holds m rows
             if j < len(self.ladder):
                 return j - self._R
         drift = self.drift[:self.size]  # off the ladder: count exactly
@@ -617,8 +623,7 @@ class ReplayBuffer:
             if self.beta0 is not None:
                 weights = self._per_weights(idx, level)
         rec = self.record[idx]
-        self._last["sample_age"] = float(self.n_added - self.added_at[idx].sum() / batch_size)
-        self._last["sample_staleness"] = float(self.n_updates - self.drift_at[idx].sum() / batch_size)
+        self._sampled = idx  # for stats(): the age and drift staleness of the last batch
         agents = lambda name: [rec[:, sl] for sl in self._agent_slices[name]]
         keys = POLICY_KINDS[self.kind][0]
         psi = [{k: rec[:, self._agent_slices[k][i]] for k in keys} for i in range(self.n_agents)]
@@ -630,9 +635,9 @@ class ReplayBuffer:
     def _move_window(self, level):
         """Put the window mass at bucket index `level`: add or drop whole buckets' block sums."""
         if level > self._window_level:
-            self._mass[0] += self._bucket_mass[self._window_level + 1:level + 1].sum(axis=0)
+            self._mass[0] += self._bucket_mass[:, self._window_level + 1:level + 1].sum(axis=1)
         else:
-            self._mass[0] -= self._bucket_mass[level + 1:self._window_level + 1].sum(axis=0)
+            self._mass[0] -= self._bucket_mass[:, level + 1:self._window_level + 1].sum(axis=1)
             np.maximum(self._mass[0], 0.0, out=self._mass[0])  # rounding residue below 0
         for below, above in zip(self._mass, self._mass[1:]):  # parents summed afresh: no residue
             n = len(below) // FAN
@@ -653,15 +658,14 @@ class ReplayBuffer:
         u -= below[node] - top[node]
         children = np.arange(FAN)
         for mass in self._mass[-2::-1]:
-            child, u = _choose(mass[node[:, None] * FAN + children], u)
+            child, u, _ = _choose(mass[node[:, None] * FAN + children], u)
             node = node * FAN + child
         rows = node[:, None] * FAN + children
-        weights = np.where(self.bucket[rows] <= level, self.priority[rows], 0.0)
-        child, u = _choose(weights, u)
+        child, u, weight = _choose(np.where(self.bucket[rows] <= level, self.priority[rows], 0.0), u)
         idx = node * FAN + child
         # Rounding (or a node whose window mass is only a rounding residue) can land a draw on a
         # row outside the window; redrawing those keeps the distribution exact.
-        missed = weights.ravel()[np.arange(batch_size) * FAN + child] <= 0
+        missed = weight <= 0
         if missed.any():
             idx[missed] = self._sample_fast(int(missed.sum()), level)
         return idx
@@ -688,8 +692,10 @@ class ReplayBuffer:
         out = dict(size=self.size, zeta=self.zeta if self.windowed else nan,
                    zeta_eff=self.zeta_eff if self.windowed else nan,
                    window_size=window, window_frac=window / self.size if self.size else nan,
-                   median_drift=self._last["median_drift"], sample_age=self._last["sample_age"],
-                   sample_drift_staleness=self._last["sample_staleness"],
+                   median_drift=self._last["median_drift"],
+                   sample_age=float(self.n_added - self.added_at[self._sampled].mean()) if self._sampled.size else nan,
+                   sample_drift_staleness=(float(self.n_updates - self.drift_at[self._sampled].mean())
+                                           if self._sampled.size else nan),
                    drift_staleness_mean=float(stale.mean()) if self.size else nan,
                    drift_staleness_max=int(stale.max()) if self.size else 0)
         if self.windowed:
