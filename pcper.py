@@ -205,8 +205,8 @@ class ReplayBuffer:
     `refresh_drift` recomputes per call (int or "all"). median_rows: the random subset the
     controller takes the median over. seed: int, None or np.random.Generator.
 
-    Per learner update: sample, update_priorities and update_drift with the batch's TD error and
-    fresh snapshot, refresh_drift, update_radius.
+    Per learner update: sample; update (the batch's TD error and fresh snapshot: update_priorities
+    and update_drift in one call); refresh_drift; update_radius.
 
     Relation to Definition 1: a sampled row's *cached* drift is <= zeta_eff, but the cache may be
     stale by up to one refresh sweep. `consistent(idx, psi_new)` recomputes the batch's drift from
@@ -296,14 +296,14 @@ class ReplayBuffer:
         self._window_level = self._R if self.windowed else 0  # the bucket index the window mass is at
         # PER weights' normaliser needs the window's minimum priority: per bucket and block, exact.
         self._block_min = np.full((self._n_buckets + 1, n_blocks), np.inf) if beta0 is not None else None
-        self._bucket_min = np.full(self._n_buckets + 1, np.inf)
+        self._bucket_min = np.full(self._n_buckets + 1, np.inf) if beta0 is not None else None
 
         self.size = self.ptr = self.n_added = self.n_updates = 0
         self.max_priority = 1.0
         self.rung = 0  # zeta_t = zeta_0 kappa^rung
         self._refresh_cursor = 0
-        self._last = dict(median_drift=float("nan"), rung_eff=0, clamped=False)
-        self._sampled = np.zeros(0, np.int64)
+        self._last = dict(median_drift=float("nan"), rung_eff=0, clamped=False,
+                          sample_age=float("nan"), sample_staleness=float("nan"))
 
     # --- the ladder -----------------------------------------------------------------------------
 
@@ -531,10 +531,9 @@ class ReplayBuffer:
                 rows = (self._refresh_cursor + np.arange(self.refresh_rows)) % self.size
                 self._refresh_cursor = int(rows[-1] + 1) % self.size
         rows = self._check_idx(rows)
-        ends = np.cumsum(self.obs_dims)
         for start in range(0, len(rows), 65536):  # chunks bound the policy's memory on huge buffers
             chunk = rows[start:start + 65536]
-            obs = np.split(self.record[chunk, self._field["obs"]], ends[:-1], axis=1)
+            obs = [self.record[chunk, sl] for sl in self._agent_slices["obs"]]
             self.update_drift(chunk, [psi_fn(i, o) for i, o in enumerate(obs)])
 
     # --- the controller -------------------------------------------------------------------------
@@ -582,7 +581,8 @@ class ReplayBuffer:
         if 0 <= i < len(self.ladder):
             if self._count[:i + 1].sum() >= m:
                 return self.rung
-            j = int(np.searchsorted(np.cumsum(self._count[:len(self.ladder)]), m))  # the first bucket at which the window holds m rows
+            # the first bucket at which the window holds m rows
+            j = int(np.searchsorted(np.cumsum(self._count[:len(self.ladder)]), m))
             if j < len(self.ladder):
                 return j - self._R
         drift = self.drift[:self.size]  # off the ladder: count exactly
@@ -623,7 +623,9 @@ class ReplayBuffer:
             if self.beta0 is not None:
                 weights = self._per_weights(idx, level)
         rec = self.record[idx]
-        self._sampled = idx  # for stats(): the age and drift staleness of the last batch
+        # what the window saw: how old the batch is, and how stale the drift it was chosen by
+        self._last["sample_age"] = self.n_added - float(self.added_at[idx].mean())
+        self._last["sample_staleness"] = self.n_updates - float(self.drift_at[idx].mean())
         agents = lambda name: [rec[:, sl] for sl in self._agent_slices[name]]
         keys = POLICY_KINDS[self.kind][0]
         psi = [{k: rec[:, self._agent_slices[k][i]] for k in keys} for i in range(self.n_agents)]
@@ -692,10 +694,8 @@ class ReplayBuffer:
         out = dict(size=self.size, zeta=self.zeta if self.windowed else nan,
                    zeta_eff=self.zeta_eff if self.windowed else nan,
                    window_size=window, window_frac=window / self.size if self.size else nan,
-                   median_drift=self._last["median_drift"],
-                   sample_age=float(self.n_added - self.added_at[self._sampled].mean()) if self._sampled.size else nan,
-                   sample_drift_staleness=(float(self.n_updates - self.drift_at[self._sampled].mean())
-                                           if self._sampled.size else nan),
+                   median_drift=self._last["median_drift"], sample_age=self._last["sample_age"],
+                   sample_drift_staleness=self._last["sample_staleness"],
                    drift_staleness_mean=float(stale.mean()) if self.size else nan,
                    drift_staleness_max=int(stale.max()) if self.size else 0)
         if self.windowed:

@@ -434,6 +434,7 @@ def test_stats_report_window_and_ages():
     assert s["window_size"] == 60 and s["window_frac"] == pytest.approx(0.6)
     assert s["zeta"] == s["zeta_eff"] == pytest.approx(0.04)
     assert s["sample_age"] > 0 and s["drift_staleness_max"] == 1
+    assert s["sample_drift_staleness"] == 1  # drift set at update 0, sampled at update 1
     for key in ("median_drift", "sample_drift_staleness", "drift_staleness_mean", "clamped", "widened"):
         assert key in s
 
