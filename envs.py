@@ -1,0 +1,99 @@
+"""The paper's five tasks behind one small interface (SPEC.md section 7).
+
+    env = make_env("spread", seed=0)
+    obs, state = env.reset(seed=0)                        # per-agent list of (obs_dim_i,), (state_dim,)
+    obs, state, rew, terminated, truncated = env.step(actions)   # actions: per-agent arrays in [-1, 1]
+
+`agents` is a fixed order; `obs_dims`, `act_dims`, `state_dim` size the buffer and networks. Actions
+are rescaled from [-1, 1] to each task's box. `rew` is (N,) float32. `terminated` is true only when
+the episode ended by the task's own termination (a fall, an unhealthy hopper), `truncated` when it hit
+the time limit; on truncation `obs` and `state` are the real final ones, never a reset.
+"""
+
+import numpy as np
+
+# name -> (the options a user may pass, with the paper's defaults)
+TASKS = {
+    "spread": dict(N=3, max_cycles=25, local_ratio=0.5),
+    "multiwalker": dict(n_walkers=3, shared_reward=True, max_cycles=500, terminate_on_fall=True),
+    "halfcheetah": dict(agent_obsk=1),
+    "hopper": dict(agent_obsk=1),
+    "pusher": dict(agent_obsk=1),
+}
+_MAMUJOCO = {"halfcheetah": ("HalfCheetah", "6x1"), "hopper": ("Hopper", "3x1"), "pusher": ("Pusher", "3p")}
+
+
+def _parallel_env(name, options):
+    if name == "spread":
+        from mpe2 import simple_spread_v3
+        return simple_spread_v3.parallel_env(continuous_actions=True, **options)
+    if name == "multiwalker":
+        from pettingzoo.sisl import multiwalker_v9
+        return multiwalker_v9.parallel_env(**options)
+    from gymnasium_robotics import mamujoco_v1
+    return mamujoco_v1.parallel_env(*_MAMUJOCO[name], **options)
+
+
+class TaskEnv:
+    """A PettingZoo parallel env seen with a fixed agent order and [-1, 1] actions."""
+
+    def __init__(self, name, seed=None, **options):
+        if name not in TASKS:
+            raise ValueError(f"env must be one of {list(TASKS)}; got {name!r}")
+        unknown = set(options) - set(TASKS[name])
+        if unknown:
+            raise ValueError(f"unknown option(s) {sorted(unknown)} for env {name!r}; "
+                             f"allowed: {sorted(TASKS[name])}")
+        self.name, self.options = name, {**TASKS[name], **options}
+        self.env = _parallel_env(name, self.options)
+        self.agents = list(self.env.possible_agents)
+        self.n_agents = len(self.agents)
+        spaces = [self.env.action_space(a) for a in self.agents]
+        self.obs_dims = [int(np.prod(self.env.observation_space(a).shape)) for a in self.agents]
+        self.act_dims = [int(np.prod(s.shape)) for s in spaces]
+        self._low = [s.low.astype(np.float32) for s in spaces]
+        self._scale = [((s.high - s.low) / 2).astype(np.float32) for s in spaces]
+        # Multiwalker's own state() fails once a fallen walker's body is gone, so its global state
+        # is the walkers' observations side by side (which is what Simple Spread's state() is too).
+        self._state_from_obs = name == "multiwalker"
+        if self._state_from_obs:
+            self.state_dim = sum(self.obs_dims)
+        elif name in _MAMUJOCO:  # MaMuJoCo's state is the single-agent task's full observation
+            self.state_dim = int(np.prod(self.env.single_agent_env.observation_space.shape))
+        else:
+            self.state_dim = int(np.prod(self.env.state_space.shape))
+        self._seed = seed
+        self._obs = None
+
+    def _observe(self, obs_dict):
+        # an agent that has left the episode (a removed walker) is seen as zeros from then on
+        obs = [np.asarray(obs_dict[a], np.float32).reshape(-1) if a in obs_dict else np.zeros(d, np.float32)
+               for a, d in zip(self.agents, self.obs_dims)]
+        state = np.concatenate(obs) if self._state_from_obs else np.asarray(self.env.state(), np.float32)
+        return obs, state
+
+    def reset(self, seed=None):
+        """Start an episode; seed (default: the constructor's, on the first reset) fixes it."""
+        seed = self._seed if seed is None else seed
+        self._seed = None  # later resets continue the env's own random stream
+        obs_dict, _ = self.env.reset(seed=seed)
+        return self._observe(obs_dict)
+
+    def step(self, actions):
+        """actions: per-agent arrays in [-1, 1] (clipped). Returns obs, state, rew (N,), terminated, truncated."""
+        if len(actions) != self.n_agents:
+            raise ValueError(f"actions must be a list of {self.n_agents} per-agent arrays; got {len(actions)}")
+        live = set(self.env.agents)
+        act = {a: self._low[i] + (np.clip(np.asarray(actions[i], np.float32).reshape(-1), -1, 1) + 1) * self._scale[i]
+               for i, a in enumerate(self.agents) if a in live}
+        obs_dict, rew_dict, term, trunc, _ = self.env.step(act)
+        obs, state = self._observe(obs_dict)
+        rew = np.array([rew_dict.get(a, 0.0) for a in self.agents], np.float32)
+        over = not self.env.agents  # every agent has left: the episode is over
+        terminated = over and any(term.values())  # a real terminal state wins over the time limit
+        return obs, state, rew, terminated, over and not terminated
+
+
+def make_env(name, seed=None, **options):
+    """The task `name` (one of TASKS) with the paper's settings, overridden by options."""
+    return TaskEnv(name, seed, **options)

@@ -1,0 +1,236 @@
+"""Compact MASAC (SPEC.md section 6): CTDE with tanh-Gaussian actors on each agent's observation,
+per-agent twin centralized critics on the global state and the joint action, Polyak target critics,
+and per-agent automatic entropy tuning.
+
+All N agents' networks are stacked: one weight tensor per layer holds every agent's (or every
+critic's) weights, so each layer is one batched matmul instead of N small ones. Agents whose sizes
+differ (Pusher: action sizes 3/1/3) are zero-padded to the largest; masks keep the padding out of
+actions, log-probabilities and losses.
+
+    learner = MASAC(obs_dims, act_dims, state_dim)
+    actions, psi = learner.act(obs)                 # psi: what the buffer stores (mean, log_std, u)
+    out = learner.update(batch)                     # one gradient step for all agents
+    out["td_error"], out["psi_new"]                 # hand back to the buffer
+"""
+
+import copy
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
+
+
+class StackedMLP(nn.Module):
+    """n independent MLPs with the same layer sizes, evaluated in one batched matmul per layer.
+
+    sizes: [in, hidden..., out]; in_dims: each network's real input size (<= in; the rest is zero
+    padding, whose weights stay zero). Input (n, B, in) -> output (n, B, out).
+    """
+
+    def __init__(self, n, sizes, in_dims):
+        super().__init__()
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for layer, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:])):
+            w = torch.zeros(n, fan_in, fan_out)
+            for k in range(n):  # Xavier-uniform on each network's real fan-in
+                real_in = in_dims[k] if layer == 0 else fan_in
+                bound = math.sqrt(6.0 / (real_in + fan_out))
+                w[k, :real_in].uniform_(-bound, bound)
+            self.weights.append(nn.Parameter(w))
+            self.biases.append(nn.Parameter(torch.zeros(n, 1, fan_out)))
+
+    def forward(self, x):
+        """x: (n, B, in), or (1, B, in) to give every network the same input."""
+        for layer, (w, b) in enumerate(zip(self.weights, self.biases)):
+            x = torch.baddbmm(b, x, w) if x.shape[0] == w.shape[0] else torch.matmul(x, w) + b
+            if layer < len(self.weights) - 1:
+                x = F.relu(x)
+        return x
+
+
+def tanh_gaussian_log_prob(u, mean, log_std, mask):
+    """log pi(tanh(u)) for pre-tanh samples u, summed over the real action dims: (n, B, A) -> (n, B).
+
+    The tanh correction log(1 - tanh(u)^2) is written 2 (log 2 - u - softplus(-2u)), which is exact
+    and stays finite where tanh(u) rounds to +-1.
+    """
+    gauss = -0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
+    squash = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
+    return ((gauss - squash) * mask).sum(-1)
+
+
+class MASAC(nn.Module):
+    """MASAC for N agents. Defaults are the paper's settings (SPEC.md section 6)."""
+
+    def __init__(self, obs_dims, act_dims, state_dim, hidden=256, lr=1e-3, gamma=0.99, tau=0.005,
+                 alpha0=1.0, autotune=True, device="cpu"):
+        super().__init__()
+        self.obs_dims, self.act_dims = list(obs_dims), list(act_dims)
+        self.n, self.gamma, self.tau, self.autotune = len(obs_dims), gamma, tau, autotune
+        self.device = torch.device(device)
+        n, o_max, a_max = self.n, max(obs_dims), max(act_dims)
+        self.actor = StackedMLP(n, [o_max, hidden, hidden, 2 * a_max], obs_dims)
+        critic_in = state_dim + sum(act_dims)
+        # critics stacked as [agent 0..N-1 twin 1, agent 0..N-1 twin 2]
+        self.critic = StackedMLP(2 * n, [critic_in, hidden, hidden, 1], [critic_in] * (2 * n))
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.log_alpha = nn.Parameter(torch.full((n,), math.log(alpha0)))
+        self.register_buffer("act_mask", (torch.arange(a_max)[None, :] < torch.tensor(act_dims)[:, None])
+                             .float()[:, None, :])  # (n, 1, a_max)
+        self.register_buffer("target_entropy", -torch.tensor(act_dims, dtype=torch.float32))
+        # where each agent's real action dims sit in the padded (n, a_max) layout, flattened
+        self.register_buffer("joint_index", torch.tensor([i * a_max + d for i, a in enumerate(act_dims)
+                                                          for d in range(a)]))
+        # for agent i's actor loss: 1 on agent i's own slice of the joint action, 0 elsewhere
+        owner = torch.repeat_interleave(torch.arange(n), torch.tensor(act_dims))
+        self.register_buffer("own_slice", (owner[None, :] == torch.arange(n)[:, None]).float()[:, None, :])
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=lr)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=lr)
+        self.to(self.device)
+
+    # --- tensors in and out -------------------------------------------------------------------
+
+    def _stack(self, arrays, width):
+        """Per-agent (B, d_i) arrays -> (n, B, width) float tensor, zero-padded."""
+        out = np.zeros((self.n, len(arrays[0]), width), np.float32)
+        for i, a in enumerate(arrays):  # a loop over the N agents: their sizes differ
+            out[i, :, :a.shape[1]] = a
+        return torch.from_numpy(out).to(self.device)
+
+    def _unstack(self, x):
+        """(n, B, width) tensor -> per-agent (B, d_i) float32 arrays."""
+        x = x.detach().cpu().numpy()
+        return [x[i, :, :d] for i, d in enumerate(self.act_dims)]
+
+    def _joint(self, a):
+        """Padded actions (n, B, a_max) -> the joint action (B, sum act_dims), in agent order."""
+        return a.permute(1, 0, 2).reshape(a.shape[1], -1)[:, self.joint_index]
+
+    # --- the policy ---------------------------------------------------------------------------
+
+    def policy(self, obs):
+        """obs (n, B, o_max) -> mean, log_std (n, B, a_max) of the pre-tanh Gaussian."""
+        mean, log_std = self.actor(obs).chunk(2, dim=-1)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def sample(self, obs):
+        """Reparametrised sample: a = tanh(u), log pi(a) (n, B), and mean, log_std, u."""
+        mean, log_std = self.policy(obs)
+        u = mean + log_std.exp() * torch.randn_like(mean)
+        return torch.tanh(u) * self.act_mask, tanh_gaussian_log_prob(u, mean, log_std, self.act_mask), mean, log_std, u
+
+    @torch.no_grad()
+    def act(self, obs, deterministic=False):
+        """obs: per-agent (B, o_i) or (o_i,) arrays. Returns per-agent actions in [-1, 1] and the
+        snapshot psi (per-agent dicts of mean, log_std, u) that the buffer stores."""
+        single = np.ndim(obs[0]) == 1
+        x = self._stack([np.atleast_2d(o) for o in obs], max(self.obs_dims))
+        mean, log_std = self.policy(x)
+        u = mean if deterministic else mean + log_std.exp() * torch.randn_like(mean)
+        actions = self._unstack(torch.tanh(u))
+        psi = [dict(mean=m, log_std=s, u=z) for m, s, z in zip(self._unstack(mean), self._unstack(log_std),
+                                                               self._unstack(u))]
+        if single:
+            actions = [a[0] for a in actions]
+            psi = [{k: v[0] for k, v in p.items()} for p in psi]
+        return actions, psi
+
+    @torch.no_grad()
+    def psi(self, agent, obs):
+        """The current snapshot of one agent's policy on obs (m, o_agent): dict(mean, log_std)."""
+        x = torch.zeros(1, len(obs), max(self.obs_dims), device=self.device)
+        x[0, :, :obs.shape[1]] = torch.as_tensor(obs, device=self.device)
+        h = x
+        for layer, (w, b) in enumerate(zip(self.actor.weights, self.actor.biases)):
+            h = torch.baddbmm(b[agent:agent + 1], h, w[agent:agent + 1])
+            if layer < len(self.actor.weights) - 1:
+                h = F.relu(h)
+        mean, log_std = h.chunk(2, dim=-1)
+        d = self.act_dims[agent]
+        return dict(mean=mean[0, :, :d].cpu().numpy(),
+                    log_std=log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)[0, :, :d].cpu().numpy())
+
+    # --- learning -----------------------------------------------------------------------------
+
+    def q_values(self, critic, state, joint):
+        """Twin critics of every agent: state (B, S) and joint (m, B, sum A) with m in {1, n}
+        -> (2, n, B). m = 1: every critic sees the same joint action; m = n: agent i's twins see
+        joint[i]."""
+        x = torch.cat([state.expand(joint.shape[0], -1, -1), joint], dim=-1)
+        return critic(x if x.shape[0] == 1 else x.repeat(2, 1, 1))[..., 0].view(2, self.n, -1)
+
+    def update(self, batch, weights=None, mask=None):
+        """One gradient step for every agent on a Batch from pcper.ReplayBuffer.
+
+        weights (B,): per-row critic-loss weights (PER importance weights); mask (B,) bool: rows to
+        learn from at all (the strict zeta-consistent window); both default to all ones.
+        Returns a dict: losses and alpha per agent (floats / lists), td_error (B,) = mean over agents
+        and twins of |y_i - Q_i^k| (SPEC.md section 4), psi_new (per-agent dicts of mean, log_std).
+        """
+        dev = self.device
+        o_max = max(self.obs_dims)
+        obs, next_obs = self._stack(batch.obs, o_max), self._stack(batch.next_obs, o_max)
+        state = torch.as_tensor(batch.state, device=dev)
+        next_state = torch.as_tensor(batch.next_state, device=dev)
+        joint = torch.as_tensor(np.concatenate(batch.act, axis=1), device=dev)
+        rew = torch.as_tensor(batch.rew, device=dev).T  # (n, B)
+        done = torch.as_tensor(batch.terminated, device=dev)
+        keep = torch.ones(len(done), device=dev) if mask is None else torch.as_tensor(mask, device=dev).float()
+        w = keep if weights is None else keep * torch.as_tensor(weights, device=dev)
+        rows = keep.sum().clamp(min=1.0)
+        alpha = self.log_alpha.exp().detach()
+
+        # critic: y_i = r_i + gamma (1 - done) (min_k Qbar_i^k(s', a') - alpha_i log pi_i(a'_i | o'_i))
+        with torch.no_grad():
+            next_a, next_logp, *_ = self.sample(next_obs)
+            q_next = self.q_values(self.critic_target, next_state, self._joint(next_a)[None]).min(0).values
+            y = rew + self.gamma * (1.0 - done) * (q_next - alpha[:, None] * next_logp)
+        q = self.q_values(self.critic, state, joint[None])
+        critic_loss = (((q - y) ** 2).sum(0) * w).sum(-1) / rows  # (n,): twins summed, as CleanRL
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.sum().backward()
+        self.critic_opt.step()
+
+        # actor: agent i's own fresh action carries the gradient; the others' fresh actions are
+        # detached (SPEC.md section 6), so agent i's loss moves only agent i's policy
+        a, logp, mean, log_std, _ = self.sample(obs)
+        fresh = self._joint(a)
+        joint_i = fresh.detach() + self.own_slice * (fresh - fresh.detach())  # (n, B, sum A)
+        self.critic.requires_grad_(False)  # the actor step needs no critic weight gradients
+        q_pi = self.q_values(self.critic, state, joint_i).min(0).values
+        actor_loss = ((alpha[:, None] * logp - q_pi) * keep).sum(-1) / rows
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.sum().backward()
+        self.actor_opt.step()
+        self.critic.requires_grad_(True)
+
+        if self.autotune:
+            alpha_loss = (-self.log_alpha.exp()[:, None] * (logp.detach() + self.target_entropy[:, None]) * keep).sum(-1) / rows
+            self.alpha_opt.zero_grad(set_to_none=True)
+            alpha_loss.sum().backward()
+            self.alpha_opt.step()
+
+        with torch.no_grad():
+            torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), self.tau)
+            td = (q.detach() - y).abs().mean(dim=(0, 1))
+        return dict(critic_loss=critic_loss.tolist(), actor_loss=actor_loss.tolist(),
+                    alpha=self.log_alpha.exp().tolist(), td_error=td.cpu().numpy().astype(np.float64),
+                    psi_new=[dict(mean=m, log_std=s) for m, s in zip(self._unstack(mean), self._unstack(log_std))])
+
+    # --- checkpoints --------------------------------------------------------------------------
+
+    def checkpoint(self):
+        """Everything a resumed run needs: networks, targets, alphas and optimiser states."""
+        return dict(model=self.state_dict(), actor_opt=self.actor_opt.state_dict(),
+                    critic_opt=self.critic_opt.state_dict(), alpha_opt=self.alpha_opt.state_dict())
+
+    def load_checkpoint(self, state):
+        self.load_state_dict(state["model"])
+        for name in ("actor_opt", "critic_opt", "alpha_opt"):
+            getattr(self, name).load_state_dict(state[name])
