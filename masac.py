@@ -89,10 +89,12 @@ class MASAC(nn.Module):
         # for agent i's actor loss: 1 on agent i's own slice of the joint action, 0 elsewhere
         owner = torch.repeat_interleave(torch.arange(n), torch.tensor(act_dims))
         self.register_buffer("own_slice", (owner[None, :] == torch.arange(n)[:, None]).float()[:, None, :])
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=lr)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=lr)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=lr)
         self.to(self.device)
+        # fused: one kernel per step for all of a network's tensors (foreach Adam spends a fifth of
+        # the update in elementwise passes here)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=lr, fused=True)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=lr, fused=True)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=lr, fused=True)
 
     # --- tensors in and out -------------------------------------------------------------------
 
