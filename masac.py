@@ -24,6 +24,26 @@ from torch import nn
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
 
+def is_weights(log_ratio, keep, clip=None, normalize=True):
+    """Multi-agent importance weights (Foerster et al. 2017, SPEC.md section 5), detached.
+
+    log_ratio (n, B): log pi_j(u_j | o_j) - log mu_j(u_j | o_j) per agent j and row; keep (B,) rows
+    in use. Agent i's weight is exp(clip(sum over j != i, -7, 7)): never its own ratio. Optionally
+    truncated at `clip`, then self-normalised to mean 1 over the kept rows. Returns (n, B).
+    """
+    w = (log_ratio.sum(0, keepdim=True) - log_ratio).clamp(-7.0, 7.0).exp()
+    if clip is not None:
+        w = w.clamp(max=clip)
+    if normalize:
+        w = w / ((w * keep).sum(-1, keepdim=True) / keep.sum().clamp(min=1.0))
+    return w.detach()
+
+
+def refer_near(log_ratio, c_max):
+    """ReF-ER: near-policy iff 1/c_max < rho < c_max, with log rho clamped to [-7, 7]. (n, B) float."""
+    return (log_ratio.clamp(-7.0, 7.0).abs() < math.log(c_max)).float()
+
+
 class StackedMLP(nn.Module):
     """n independent MLPs with the same layer sizes, evaluated in one batched matmul per layer.
 
@@ -53,23 +73,50 @@ class StackedMLP(nn.Module):
         return x
 
 
+CORRECTIONS = ("none", "is", "refer")  # the loss side of the replay strategies (SPEC.md section 5)
+
+
+def gaussian_log_prob(u, mean, log_std, mask):
+    """log N(u; mean, exp(log_std)^2) summed over the real action dims: (n, B, A) -> (n, B).
+
+    In pre-tanh space: likelihood ratios of tanh-Gaussian policies need nothing more, since the
+    tanh Jacobians of the two policies cancel."""
+    return ((-0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)) * mask).sum(-1)
+
+
 def tanh_gaussian_log_prob(u, mean, log_std, mask):
     """log pi(tanh(u)) for pre-tanh samples u, summed over the real action dims: (n, B, A) -> (n, B).
 
     The tanh correction log(1 - tanh(u)^2) is written 2 (log 2 - u - softplus(-2u)), which is exact
     and stays finite where tanh(u) rounds to +-1.
     """
-    gauss = -0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)
     squash = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
-    return ((gauss - squash) * mask).sum(-1)
+    return gaussian_log_prob(u, mean, log_std, mask) - (squash * mask).sum(-1)
+
+
+def gaussian_kl(mean_old, log_std_old, mean_new, log_std_new, mask):
+    """KL(old || new) of diagonal Gaussians over the real action dims: (n, B, A) -> (n, B)."""
+    kl = (log_std_new - log_std_old
+          + 0.5 * ((2 * log_std_old).exp() + (mean_old - mean_new) ** 2) / (2 * log_std_new).exp() - 0.5)
+    return (kl * mask).sum(-1)
 
 
 class MASAC(nn.Module):
     """MASAC for N agents. Defaults are the paper's settings (SPEC.md section 6)."""
 
     def __init__(self, obs_dims, act_dims, state_dim, hidden=256, lr=1e-3, gamma=0.99, tau=0.005,
-                 alpha0=1.0, autotune=True, device="cpu"):
+                 alpha0=1.0, autotune=True, device="cpu", correction="none", is_clip=None, is_normalize=True,
+                 refer_c=4.0, refer_a=5e-7, refer_d=0.1, refer_eta=1e-4, refer_beta0=0.3):
+        """correction: the loss side of the replay strategy: "none", "is" (multi-agent importance
+        sampling: critic i weighted by the other agents' likelihood ratios, clipped in log space
+        to [-7, 7], truncated at is_clip if given, self-normalised over the batch unless
+        is_normalize is False) or "refer" (multi-agent ReF-ER with the constants C, A, D, eta and
+        beta0 of SPEC.md section 5)."""
         super().__init__()
+        if correction not in CORRECTIONS:
+            raise ValueError(f"correction must be one of {list(CORRECTIONS)}; got {correction!r}")
+        self.correction, self.is_clip, self.is_normalize = correction, is_clip, is_normalize
+        self.refer_c, self.refer_a, self.refer_d, self.refer_eta = refer_c, refer_a, refer_d, refer_eta
         self.obs_dims, self.act_dims = list(obs_dims), list(act_dims)
         self.n, self.gamma, self.tau, self.autotune = len(obs_dims), gamma, tau, autotune
         self.device = torch.device(device)
@@ -89,6 +136,8 @@ class MASAC(nn.Module):
         # for agent i's actor loss: 1 on agent i's own slice of the joint action, 0 elsewhere
         owner = torch.repeat_interleave(torch.arange(n), torch.tensor(act_dims))
         self.register_buffer("own_slice", (owner[None, :] == torch.arange(n)[:, None]).float()[:, None, :])
+        self.register_buffer("refer_beta", torch.full((n,), float(refer_beta0)))
+        self.register_buffer("n_updates", torch.zeros((), dtype=torch.long))  # gradient steps, for c_max
         self.to(self.device)
         # fused: one kernel per step for all of a network's tensors (foreach Adam spends a fifth of
         # the update in elementwise passes here)
@@ -121,11 +170,14 @@ class MASAC(nn.Module):
         mean, log_std = self.actor(obs).chunk(2, dim=-1)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
-    def sample(self, obs):
-        """Reparametrised sample: a = tanh(u), log pi(a) (n, B), and mean, log_std, u."""
-        mean, log_std = self.policy(obs)
+    def sample(self, mean, log_std):
+        """Reparametrised sample from the policy (mean, log_std): a = tanh(u) and log pi(a) (n, B)."""
         u = mean + log_std.exp() * torch.randn_like(mean)
-        return torch.tanh(u) * self.act_mask, tanh_gaussian_log_prob(u, mean, log_std, self.act_mask), mean, log_std, u
+        return torch.tanh(u) * self.act_mask, tanh_gaussian_log_prob(u, mean, log_std, self.act_mask)
+
+    def c_max(self):
+        """ReF-ER's trust bound c_max(t) = 1 + C / (1 + A t), t = gradient steps so far."""
+        return 1.0 + self.refer_c / (1.0 + self.refer_a * float(self.n_updates))
 
     @torch.no_grad()
     def act(self, obs, deterministic=False):
@@ -167,16 +219,18 @@ class MASAC(nn.Module):
         x = torch.cat([state.expand(joint.shape[0], -1, -1), joint], dim=-1)
         return critic(x if x.shape[0] == 1 else x.repeat(2, 1, 1))[..., 0].view(2, self.n, -1)
 
-    def update(self, batch, weights=None, mask=None):
+    def update(self, batch, weights=None, mask=None, far_fraction=None):
         """One gradient step for every agent on a Batch from pcper.ReplayBuffer.
 
         weights (B,): per-row critic-loss weights (PER importance weights); mask (B,) bool: rows to
         learn from at all (the strict zeta-consistent window); both default to all ones.
-        Returns a dict: losses and alpha per agent (floats / lists), td_error (B,) = mean over agents
-        and twins of |y_i - Q_i^k| (SPEC.md section 4), psi_new (per-agent dicts of mean, log_std).
+        far_fraction (N,): ReF-ER's far-policy fraction over the buffer (default: this batch's).
+        Returns a dict: losses and alpha per agent, td_error (B,) = mean over agents and twins of
+        |y_i - Q_i^k| (SPEC.md section 4), psi_new (per-agent dicts of mean, log_std), and the
+        correction's diagnostics (IS weights; ReF-ER's far flags (B, N), beta and c_max).
         """
-        dev = self.device
-        o_max = max(self.obs_dims)
+        dev, n = self.device, self.n
+        o_max, a_max = max(self.obs_dims), max(self.act_dims)
         obs, next_obs = self._stack(batch.obs, o_max), self._stack(batch.next_obs, o_max)
         state = torch.as_tensor(batch.state, device=dev)
         next_state = torch.as_tensor(batch.next_state, device=dev)
@@ -187,26 +241,54 @@ class MASAC(nn.Module):
         w = keep if weights is None else keep * torch.as_tensor(weights, device=dev)
         rows = keep.sum().clamp(min=1.0)
         alpha = self.log_alpha.exp().detach()
+        # the current policy on the batch, with gradient: the critic step leaves the actors as
+        # they are, so the actor loss below reuses this pass
+        mean, log_std = self.policy(obs)
+        out = {}
+
+        critic_w = w.expand(n, -1)  # (n, B): agent i's per-row critic weights
+        if self.correction != "none":
+            old = {k: self._stack([p[k] for p in batch.psi], a_max) for k in ("u", "mean", "log_std")}
+            log_ratio = (gaussian_log_prob(old["u"], mean.detach(), log_std.detach(), self.act_mask)
+                         - gaussian_log_prob(old["u"], old["mean"], old["log_std"], self.act_mask))  # (n, B)
+        if self.correction == "is":
+            w_is = is_weights(log_ratio, keep, self.is_clip, self.is_normalize)
+            critic_w = critic_w * w_is
+            kept = w_is * keep
+            out.update(is_weights=w_is.cpu().numpy(), is_weight_mean=(kept.sum(-1) / rows).tolist(),
+                       is_weight_max=kept.max(-1).values.tolist(),
+                       is_ess=(kept.sum(-1) ** 2 / (kept ** 2).sum(-1).clamp(min=1e-12)).tolist())
+        if self.correction == "refer":
+            c_max = self.c_max()
+            near = refer_near(log_ratio, c_max)
+            critic_w = critic_w * near  # a far row gives agent i's critic no gradient
+            out.update(far=(near == 0).T.cpu().numpy(), c_max=c_max)
 
         # critic: y_i = r_i + gamma (1 - done) (min_k Qbar_i^k(s', a') - alpha_i log pi_i(a'_i | o'_i))
         with torch.no_grad():
-            next_a, next_logp, *_ = self.sample(next_obs)
+            next_a, next_logp = self.sample(*self.policy(next_obs))
             q_next = self.q_values(self.critic_target, next_state, self._joint(next_a)[None]).min(0).values
             y = rew + self.gamma * (1.0 - done) * (q_next - alpha[:, None] * next_logp)
         q = self.q_values(self.critic, state, joint[None])
-        critic_loss = (((q - y) ** 2).sum(0) * w).sum(-1) / rows  # (n,): twins summed, as CleanRL
+        critic_loss = (((q - y) ** 2).sum(0) * critic_w).sum(-1) / rows  # (n,): twins summed, as CleanRL
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.sum().backward()
         self.critic_opt.step()
 
         # actor: agent i's own fresh action carries the gradient; the others' fresh actions are
         # detached (SPEC.md section 6), so agent i's loss moves only agent i's policy
-        a, logp, mean, log_std, _ = self.sample(obs)
+        a, logp = self.sample(mean, log_std)
         fresh = self._joint(a)
         joint_i = fresh.detach() + self.own_slice * (fresh - fresh.detach())  # (n, B, sum A)
         self.critic.requires_grad_(False)  # the actor step needs no critic weight gradients
         q_pi = self.q_values(self.critic, state, joint_i).min(0).values
-        actor_loss = ((alpha[:, None] * logp - q_pi) * keep).sum(-1) / rows
+        terms = alpha[:, None] * logp - q_pi
+        if self.correction == "refer":
+            # beta_i near (alpha log pi - min Q) + (1 - beta_i) KL(mu_i || pi_i), the KL on every row
+            beta = self.refer_beta[:, None]
+            kl = gaussian_kl(old["mean"], old["log_std"], mean, log_std, self.act_mask)
+            terms = beta * near * terms + (1.0 - beta) * kl
+        actor_loss = (terms * keep).sum(-1) / rows
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.sum().backward()
         self.actor_opt.step()
@@ -221,9 +303,17 @@ class MASAC(nn.Module):
         with torch.no_grad():
             torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), self.tau)
             td = (q.detach() - y).abs().mean(dim=(0, 1))
-        return dict(critic_loss=critic_loss.tolist(), actor_loss=actor_loss.tolist(),
-                    alpha=self.log_alpha.exp().tolist(), td_error=td.cpu().numpy().astype(np.float64),
-                    psi_new=[dict(mean=m, log_std=s) for m, s in zip(self._unstack(mean), self._unstack(log_std))])
+            if self.correction == "refer":
+                far = 1.0 - near.mean(-1) if far_fraction is None else torch.as_tensor(far_fraction, device=dev).float()
+                eta = self.refer_eta
+                self.refer_beta.copy_(torch.where(far > self.refer_d, (1 - eta) * self.refer_beta,
+                                                  (1 - eta) * self.refer_beta + eta))
+                out["beta"] = self.refer_beta.tolist()
+            self.n_updates += 1
+        out.update(critic_loss=critic_loss.tolist(), actor_loss=actor_loss.tolist(), alpha=self.log_alpha.exp().tolist(),
+                   td_error=td.cpu().numpy().astype(np.float64),
+                   psi_new=[dict(mean=m, log_std=s) for m, s in zip(self._unstack(mean), self._unstack(log_std))])
+        return out
 
     # --- checkpoints --------------------------------------------------------------------------
 

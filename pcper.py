@@ -174,6 +174,15 @@ def _check_finite(name, x):
         raise ValueError(f"{name} contains NaN or inf")
 
 
+def _last_of_each(idx):
+    """For rows drawn more than once, keep the last: the distinct rows (m,) and where in idx their
+    last draw is (m,), as a plain assignment with duplicates would."""
+    order = np.argsort(idx, kind="stable")
+    rows = idx[order]
+    last = np.append(rows[1:] != rows[:-1], True)
+    return rows[last], order[last]
+
+
 _UP_TO = np.triu(np.ones((FAN, FAN)))  # weights @ _UP_TO: each child's mass plus its elders'
 
 
@@ -298,6 +307,11 @@ class ReplayBuffer:
         self._block_min = np.full((self._n_buckets + 1, n_blocks), np.inf) if beta0 is not None else None
         self._bucket_min = np.full(self._n_buckets + 1, np.inf) if beta0 is not None else None
 
+        # ReF-ER's far-policy flag per row and agent, refreshed when the row is sampled (new rows
+        # are near-policy), so the buffer-wide far fraction is a count, not a pass over the buffer
+        self.far = np.zeros((self.capacity, self.n_agents), bool) if strategy == "refer" else None
+        self._far_count = np.zeros(self.n_agents, np.int64)
+
         self.size = self.ptr = self.n_added = self.n_updates = 0
         self.max_priority = 1.0
         self.rung = 0  # zeta_t = zeta_0 kappa^rung
@@ -410,6 +424,9 @@ class ReplayBuffer:
 
         rows = (self.ptr + np.arange(n)) % self.capacity
         self.record[rows] = row
+        if self.far is not None:
+            self._far_count -= self.far[rows].sum(axis=0)
+            self.far[rows] = False
         # drift 0 is in the lowest bucket
         self._set(rows, np.zeros(n, np.int8), np.full(n, self.max_priority if self.prioritized else 1.0))
         self.drift[rows] = 0.0
@@ -474,13 +491,9 @@ class ReplayBuffer:
             drift = drift.astype(np.float32)
             self.drift[idx] = drift  # a row drawn twice gets the same drift: same snapshot, same policy
             self.drift_at[idx] = self.n_updates
-        # a row drawn twice keeps its last TD error, as a plain assignment would
-        order = np.argsort(idx, kind="stable")
-        rows = idx[order]
-        last = np.append(rows[1:] != rows[:-1], True)
-        rows = rows[last]
+        rows, where = _last_of_each(idx)  # a row drawn twice keeps its last TD error
         if td_error is not None and self.prioritized:
-            priority = td_priority(td[order[last]], self.alpha, self.eps)
+            priority = td_priority(td[where], self.alpha, self.eps)
             self.max_priority = max(self.max_priority, float(priority.max()))
         else:
             priority = self.priority[rows]
@@ -511,6 +524,23 @@ class ReplayBuffer:
     def update_drift(self, idx, psi_new):
         """update(idx, psi_new=psi_new): recompute rows' drift; returns the fresh drift (B,)."""
         return self.update(idx, psi_new=psi_new)
+
+    def set_far(self, idx, far):
+        """ReF-ER: store rows' far-policy flags far (B, N) bool, as classified when sampled."""
+        if self.far is None:
+            raise ValueError(f"set_far is for strategy 'refer'; this buffer's is {self.strategy!r}")
+        idx = self._check_idx(idx)
+        far = np.asarray(far, bool)
+        if far.shape != (len(idx), self.n_agents):
+            raise ValueError(f"far must have shape ({len(idx)}, {self.n_agents}); got {far.shape}")
+        rows, where = _last_of_each(idx)
+        far = far[where]
+        self._far_count += far.sum(axis=0) - self.far[rows].sum(axis=0)
+        self.far[rows] = far
+
+    def far_fraction(self):
+        """ReF-ER: the fraction of stored rows that are far-policy, per agent: (N,)."""
+        return self._far_count / max(self.size, 1)
 
     def consistent(self, idx, psi_new):
         """The strict form of Definition 1: refresh rows idx from psi_new and return (B,) bool,
@@ -721,6 +751,8 @@ class ReplayBuffer:
         arrays.update({f"mass{l}": m for l, m in enumerate(self._mass)})
         if self._block_min is not None:
             arrays.update(block_min=self._block_min, bucket_min=self._bucket_min)
+        if self.far is not None:
+            arrays.update(far=self.far[:n], far_count=self._far_count)
         meta = dict(config=self._config(), scalars={k: getattr(self, k) for k in self._SCALARS},
                     last=self._last, bit_generator=type(self.rng.bit_generator).__name__,
                     rng=self.rng.bit_generator.state)
@@ -745,6 +777,8 @@ class ReplayBuffer:
                 m[:] = f[f"mass{l}"]
             if buf._block_min is not None:
                 buf._block_min[:], buf._bucket_min[:] = f["block_min"], f["bucket_min"]
+            if buf.far is not None:
+                buf.far[:n], buf._far_count[:] = f["far"], f["far_count"]
         for k, v in meta["scalars"].items():
             setattr(buf, k, v)
         buf._last = meta["last"]
@@ -754,4 +788,5 @@ class ReplayBuffer:
         """Bytes held by the buffer's arrays (the float32 `record` is the raw payload)."""
         arrays = [self.record, self.priority, self.bucket, self.drift, self.added_at, self.drift_at,
                   self._count, self._bucket_mass, *self._mass]
-        return sum(a.nbytes for a in arrays) + (self._block_min.nbytes if self._block_min is not None else 0)
+        arrays += [a for a in (self._block_min, self.far) if a is not None]
+        return sum(a.nbytes for a in arrays)

@@ -27,7 +27,6 @@ from masac import MASAC
 from pcper import STRATEGIES, ReplayBuffer
 
 BUDGETS = {"spread": 400_000, "multiwalker": 300_000, "halfcheetah": 400_000, "hopper": 400_000, "pusher": 300_000}
-LOSS_SIDE_PENDING = {"is", "refer"}  # their loss corrections land with the baselines issue
 
 
 class Parser(argparse.ArgumentParser):
@@ -101,6 +100,13 @@ def build_parser():
     a("--no-clamp", dest="clamp_zeta", action="store_false", help="let zeta leave the drift range (the paper's bare rule)")
     a("--refresh-rows", type=refresh_rows, default=256, help="rows whose drift is recomputed per update, or 'all'")
     a("--median-rows", type=positive(int), default=4096, help="rows the controller's median is taken over")
+    a("--is-clip", type=positive(float), default=None, help="IS: truncate the weights at this value (default: no truncation)")
+    a("--is-no-normalize", dest="is_normalize", action="store_false", help="IS: do not self-normalise the weights over the batch")
+    a("--refer-c", type=positive(float), default=4.0, help="ReF-ER: C in c_max(t) = 1 + C / (1 + A t)")
+    a("--refer-a", type=positive(float), default=5e-7, help="ReF-ER: A in c_max(t)")
+    a("--refer-d", type=positive(float), default=0.1, help="ReF-ER: target far-policy fraction D")
+    a("--refer-eta", type=positive(float), default=1e-4, help="ReF-ER: beta's step size eta")
+    a("--refer-beta0", type=float, default=0.3, help="ReF-ER: initial beta, in [0, 1]")
     a("--strict-window", action="store_true",
       help="drop batch rows whose fresh drift is above zeta_eff (Definition 1 exactly); logs the fraction dropped")
     a("--device", default="cpu", help="torch device: cpu, or cuda when present")
@@ -114,9 +120,8 @@ def build_parser():
 
 def check_args(parser, args):
     """What argparse's types cannot see; failures are one-line errors with exit status 2."""
-    if args.replay in LOSS_SIDE_PENDING:
-        parser.error(f"--replay {args.replay}: its loss correction is not implemented yet "
-                     f"(choose one of {sorted(set(STRATEGIES) - LOSS_SIDE_PENDING)})")
+    if not 0 <= args.refer_beta0 <= 1:
+        parser.error(f"--refer-beta0 must be in [0, 1]; got {args.refer_beta0}")
     if not args.kappa > 1:
         parser.error(f"--kappa must be > 1; got {args.kappa}")
     if not args.per_alpha >= 0:
@@ -176,7 +181,11 @@ class Run:
         self.eval_env = make_env(args.env, **options)
         e = self.env
         self.learner = MASAC(e.obs_dims, e.act_dims, e.state_dim, hidden=args.hidden, lr=args.lr, gamma=args.gamma,
-                             tau=args.tau, alpha0=args.alpha0, autotune=args.autotune, device=args.device)
+                             tau=args.tau, alpha0=args.alpha0, autotune=args.autotune, device=args.device,
+                             correction=args.replay if args.replay in ("is", "refer") else "none",
+                             is_clip=args.is_clip, is_normalize=args.is_normalize, refer_c=args.refer_c,
+                             refer_a=args.refer_a, refer_d=args.refer_d, refer_eta=args.refer_eta,
+                             refer_beta0=args.refer_beta0)
         self.buffer = ReplayBuffer(e.obs_dims, e.act_dims, e.state_dim, args.buffer_size, kind="gaussian",
                                    strategy=args.replay, zeta_target=args.zeta_target, kappa=args.kappa,
                                    alpha=args.per_alpha, eps=args.per_eps, beta0=args.per_beta0,
@@ -187,7 +196,7 @@ class Run:
         self.episode_return = np.zeros(e.n_agents)
         self.finished = []  # per-agent returns of episodes finished since the last row
         self.last_eval = (None, None, None)
-        self.losses, self.dropped = [], []
+        self.losses, self.dropped, self.diagnostics = [], [], []
         self.stop_requested = False
 
     # --- checkpoints ----------------------------------------------------------------------------
@@ -197,7 +206,8 @@ class Run:
         self.buffer.save(os.path.join(self.dir, "buffer.npz"))
         state = dict(step=self.step, episode=self.episode, episode_actions=self.episode_actions,
                      episode_return=self.episode_return, finished=self.finished, last_eval=self.last_eval,
-                     losses=self.losses, dropped=self.dropped, learner=self.learner.checkpoint(),
+                     losses=self.losses, dropped=self.dropped, diagnostics=self.diagnostics,
+                     learner=self.learner.checkpoint(),
                      torch_rng=torch.get_rng_state(), buffer_added=self.buffer.n_added)
         tmp = os.path.join(self.dir, "checkpoint.pt.tmp")
         torch.save(state, tmp)
@@ -210,7 +220,8 @@ class Run:
             raise RuntimeError(f"{self.dir}: buffer.npz and checkpoint.pt are from different steps")
         self.learner.load_checkpoint(state["learner"])
         torch.set_rng_state(state["torch_rng"])
-        for key in ("step", "episode", "episode_actions", "episode_return", "finished", "last_eval", "losses", "dropped"):
+        for key in ("step", "episode", "episode_actions", "episode_return", "finished", "last_eval", "losses",
+                    "dropped", "diagnostics"):
             setattr(self, key, state[key])
 
     def start_episode(self):
@@ -268,10 +279,15 @@ class Run:
         if self.args.strict_window:
             mask = buf.consistent(batch.idx, [learner.psi(i, o) for i, o in enumerate(batch.obs)])
             self.dropped.append(1.0 - float(mask.mean()))
-        out = learner.update(batch, weights=batch.weights, mask=mask)
+        refer = self.args.replay == "refer"
+        out = learner.update(batch, weights=batch.weights, mask=mask, far_fraction=buf.far_fraction() if refer else None)
         buf.update(batch.idx, td_error=out["td_error"], psi_new=None if mask is not None else out["psi_new"])
+        if refer:
+            buf.set_far(batch.idx, out["far"])
         buf.refresh_drift(learner.psi)
         self.losses.append((np.mean(out["critic_loss"]), np.mean(out["actor_loss"]), out["alpha"]))
+        if self.args.replay == "is":
+            self.diagnostics.append([np.mean(out[k]) for k in ("is_weight_mean", "is_weight_max", "is_ess")])
 
     def log_row(self, elapsed, steps):
         s = self.buffer.stats()
@@ -289,6 +305,13 @@ class Run:
                    drift_staleness=s["sample_drift_staleness"],
                    strict_dropped=float(np.mean(self.dropped)) if self.dropped else None)
         row.update({f"alpha_{i}": float(a) for i, a in enumerate(alphas)})
+        if self.args.replay == "is":  # the weights over the rows since the last row, mean over agents
+            d = np.mean(self.diagnostics, axis=0) if self.diagnostics else [None] * 3
+            row.update(is_weight_mean=d[0], is_weight_max=d[1], is_ess=d[2])
+        if self.args.replay == "refer":
+            row.update(refer_c_max=self.learner.c_max())
+            row.update({f"refer_beta_{i}": b for i, b in enumerate(self.learner.refer_beta.tolist())})
+            row.update({f"refer_far_{i}": float(f) for i, f in enumerate(self.buffer.far_fraction())})
         path = os.path.join(self.dir, "progress.csv")
         new = not os.path.exists(path)
         with open(path, "a", newline="") as f:
@@ -302,7 +325,7 @@ class Run:
             if new:
                 f.write("step,seconds,steps_per_s\n")
             f.write(f"{self.step},{elapsed:.3f},{steps / max(elapsed, 1e-9):.2f}\n")
-        self.finished, self.losses, self.dropped = [], [], []
+        self.finished, self.losses, self.dropped, self.diagnostics = [], [], [], []
 
     def postfix(self):
         s = self.buffer.stats()

@@ -27,11 +27,8 @@ def rows(run_dir, name="progress.csv"):
         return list(csv.DictReader(f))
 
 
-IMPLEMENTED = sorted(set(run.STRATEGIES) - run.LOSS_SIDE_PENDING)
-
-
 @pytest.mark.parametrize("env", list(envs.TASKS))
-@pytest.mark.parametrize("replay", IMPLEMENTED)
+@pytest.mark.parametrize("replay", list(run.STRATEGIES))
 def test_smoke_every_task_and_strategy(tmp_path, env, replay):
     options = {"halfcheetah": ["--env-option", "agent_obsk=0"]}.get(env, [])
     run_dir = train(tmp_path, "--env", env, "--replay", replay, "--steps", "100", *options)
@@ -42,6 +39,11 @@ def test_smoke_every_task_and_strategy(tmp_path, env, replay):
     assert np.isfinite(float(last["critic_loss"])) and float(last["alpha_0"]) > 0
     if replay in ("pc", "pcper"):
         assert 0 < float(last["window_frac"]) <= 1 and float(last["zeta"]) > 0
+    if replay == "is":
+        assert float(last["is_weight_mean"]) == pytest.approx(1.0) and float(last["is_ess"]) > 0
+    if replay == "refer":
+        assert 1 < float(last["refer_c_max"]) <= 5 and 0 <= float(last["refer_far_0"]) <= 1
+        assert 0 < float(last["refer_beta_0"]) < 1
     assert os.path.exists(os.path.join(run_dir, "checkpoint.pt"))
 
 
@@ -116,8 +118,8 @@ def test_strict_window_logs_dropped_fraction(tmp_path):
 
 @pytest.mark.parametrize("flags, message", [
     (["--env", "pong"], "argument --env: invalid choice: 'pong'"),
-    (["--replay", "is"], "--replay is: its loss correction is not implemented yet"),
-    (["--replay", "refer"], "--replay refer: its loss correction is not implemented yet"),
+    (["--replay", "prioritized"], "argument --replay: invalid choice: 'prioritized'"),
+    (["--refer-beta0", "2"], "--refer-beta0 must be in [0, 1]"),
     (["--kappa", "1"], "--kappa must be > 1"),
     (["--steps", "-5"], "argument --steps"),
     (["--env-option", "N4"], "expected KEY=VALUE"),
