@@ -34,6 +34,7 @@ def is_weights(log_ratio, keep, clip=None, normalize=True):
     w = (log_ratio.sum(0, keepdim=True) - log_ratio).clamp(-7.0, 7.0).exp()
     if clip is not None:
         w = w.clamp(max=clip)
+    # choice: truncation first, then normalisation, per agent, over the rows the strict window kept
     if normalize:
         w = w / ((w * keep).sum(-1, keepdim=True) / keep.sum().clamp(min=1.0))
     return w.detach()
@@ -288,6 +289,7 @@ class MASAC(nn.Module):
             beta = self.refer_beta[:, None]
             kl = gaussian_kl(old["mean"], old["log_std"], mean, log_std, self.act_mask)
             terms = beta * near * terms + (1.0 - beta) * kl
+        # choice (ReF-ER): far rows count in the mean with a zero policy-gradient term, as the KL does
         actor_loss = (terms * keep).sum(-1) / rows
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.sum().backward()
@@ -304,6 +306,8 @@ class MASAC(nn.Module):
             torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), self.tau)
             td = (q.detach() - y).abs().mean(dim=(0, 1))
             if self.correction == "refer":
+                # choice: the buffer's far fraction as it stood before this batch's flags were
+                # refreshed (run.py refreshes them right after), one update of lag
                 far = 1.0 - near.mean(-1) if far_fraction is None else torch.as_tensor(far_fraction, device=dev).float()
                 eta = self.refer_eta
                 self.refer_beta.copy_(torch.where(far > self.refer_d, (1 - eta) * self.refer_beta,

@@ -308,7 +308,8 @@ class ReplayBuffer:
         self._bucket_min = np.full(self._n_buckets + 1, np.inf) if beta0 is not None else None
 
         # ReF-ER's far-policy flag per row and agent, refreshed when the row is sampled (new rows
-        # are near-policy), so the buffer-wide far fraction is a count, not a pass over the buffer
+        # are near-policy), so the buffer-wide far fraction is a count, not a pass over the buffer.
+        # Choice: a flag keeps the c_max of its row's last sampling; it is not re-judged as c_max shrinks.
         self.far = np.zeros((self.capacity, self.n_agents), bool) if strategy == "refer" else None
         self._far_count = np.zeros(self.n_agents, np.int64)
 
