@@ -6,7 +6,7 @@
 
 Each run writes runs/<env>__<replay>__<seed>__<time>/: config.json, progress.csv (one row per
 --log-every steps; identical for the same seed on the same machine), timing.csv (wall-clock
-throughput, kept apart so progress.csv stays reproducible), checkpoint.pt and buffer.npz.
+throughput, kept apart so progress.csv stays reproducible), checkpoint.pt and buffer-<step>.npz.
 Ctrl-C (or --stop-at) stops cleanly; --resume continues exactly where the run stopped.
 """
 
@@ -160,13 +160,11 @@ def evaluate(learner, env, seed, episodes):
     return float(totals.mean()), float(totals.sum())
 
 
-COLUMNS = ["step", "episodes", "episode_return_mean", "episode_return_sum", "eval_step", "eval_return_mean",
-           "eval_return_sum", "critic_loss", "actor_loss", "zeta", "zeta_eff", "window_frac", "median_drift",
-           "replay_age", "drift_staleness", "strict_dropped"]
-
-
 def fmt(x):
-    return "" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.6g}" if isinstance(x, float) else str(x)
+    """A CSV cell: empty for missing values, 6 significant digits for floats."""
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return ""
+    return f"{x:.6g}" if isinstance(x, float) else str(x)
 
 
 class Run:
@@ -202,9 +200,11 @@ class Run:
     # --- checkpoints ----------------------------------------------------------------------------
 
     def save(self):
-        """buffer.npz, then checkpoint.pt, each written atomically; checkpoint.pt names the step."""
-        self.buffer.save(os.path.join(self.dir, "buffer.npz"))
-        state = dict(step=self.step, episode=self.episode, episode_actions=self.episode_actions,
+        """buffer-<step>.npz, then checkpoint.pt naming it, each written atomically; older buffer
+        files go only after checkpoint.pt is in place, so a crash at any point leaves a loadable pair."""
+        buffer_file = f"buffer-{self.step}.npz"
+        self.buffer.save(os.path.join(self.dir, buffer_file))
+        state = dict(step=self.step, episode=self.episode, episode_actions=self.episode_actions, buffer_file=buffer_file,
                      episode_return=self.episode_return, finished=self.finished, last_eval=self.last_eval,
                      losses=self.losses, dropped=self.dropped, diagnostics=self.diagnostics,
                      learner=self.learner.checkpoint(),
@@ -212,12 +212,15 @@ class Run:
         tmp = os.path.join(self.dir, "checkpoint.pt.tmp")
         torch.save(state, tmp)
         os.replace(tmp, os.path.join(self.dir, "checkpoint.pt"))
+        for name in os.listdir(self.dir):
+            if name.startswith("buffer-") and name != buffer_file:
+                os.remove(os.path.join(self.dir, name))
 
     def load(self):
         state = torch.load(os.path.join(self.dir, "checkpoint.pt"), weights_only=False)
-        self.buffer = ReplayBuffer.load(os.path.join(self.dir, "buffer.npz"))
+        self.buffer = ReplayBuffer.load(os.path.join(self.dir, state["buffer_file"]))
         if self.buffer.n_added != state["buffer_added"]:
-            raise RuntimeError(f"{self.dir}: buffer.npz and checkpoint.pt are from different steps")
+            raise RuntimeError(f"{self.dir}: {state['buffer_file']} and checkpoint.pt are from different steps")
         self.learner.load_checkpoint(state["learner"])
         torch.set_rng_state(state["torch_rng"])
         for key in ("step", "episode", "episode_actions", "episode_return", "finished", "last_eval", "losses",
@@ -243,10 +246,11 @@ class Run:
             # before learning starts this is the initial actors (SPEC.md section 6)
             actions, psi = learner.act(self.obs)
             next_obs, next_state, rew, terminated, truncated = self.env.step(actions)
-            buf.add(self.obs, actions, rew[None], next_obs, self.state, next_state, terminated, psi)
+            # next_obs is the real final observation when the episode ends, truncated or not
+            buf.add(self.obs, actions, rew, next_obs, self.state, next_state, terminated, psi)
             self.episode_actions.append(actions)
             self.episode_return += rew
-            self.obs, self.state = next_obs, next_state  # on truncation: the real final observation
+            self.obs, self.state = next_obs, next_state
             self.step += 1
             if terminated or truncated:
                 self.finished.append(self.episode_return)
@@ -352,8 +356,8 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if args.resume:
         run_dir = args.resume
-        if not all(os.path.isfile(os.path.join(run_dir, f)) for f in ("config.json", "checkpoint.pt", "buffer.npz")):
-            parser.error(f"--resume {run_dir}: needs config.json, checkpoint.pt and buffer.npz there")
+        if not all(os.path.isfile(os.path.join(run_dir, f)) for f in ("config.json", "checkpoint.pt")):
+            parser.error(f"--resume {run_dir}: needs config.json and checkpoint.pt there")
         with open(os.path.join(run_dir, "config.json")) as f:
             saved = json.load(f)
         saved["env_option"] = [tuple(o) for o in saved["env_option"]]

@@ -124,7 +124,7 @@ def test_strict_window_logs_dropped_fraction(tmp_path):
     (["--steps", "-5"], "argument --steps"),
     (["--env-option", "N4"], "expected KEY=VALUE"),
     (["--env-option", "n_walkers=4"], "not known for --env spread"),
-    (["--resume", "/nonexistent/run"], "needs config.json"),
+    (["--resume", "/nonexistent/run"], "needs config.json and checkpoint.pt"),
 ])
 def test_bad_flags_give_one_line_and_status_2(flags, message):
     proc = subprocess.run([sys.executable, os.path.join(HERE, "run.py"), *flags], cwd=HERE,
