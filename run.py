@@ -16,6 +16,7 @@ import json
 import math
 import os
 import signal
+import subprocess
 import sys
 import time
 
@@ -68,15 +69,20 @@ def env_option(text):
 
 
 def build_parser():
-    p = Parser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = Parser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+               allow_abbrev=False)
     a = p.add_argument
     a("--env", choices=list(TASKS), default="spread", help="the task")
     a("--env-option", type=env_option, action="append", default=[], metavar="KEY=VALUE",
       help="a task option, e.g. N=4 or max_cycles=50 (spread), n_walkers=4, agent_obsk=2")
-    a("--replay", choices=list(STRATEGIES), default="pcper", help="the replay strategy")
+    a("--replay", type=replay_list, default=["pcper"],
+      help=f"the replay strategy ({', '.join(STRATEGIES)}); a comma-separated list or 'all' runs a grid")
     a("--steps", "--total-timesteps", dest="steps", type=positive(int), default=None,
       help="environment steps (default: the paper's budget for the task)")
     a("--seed", type=non_negative_int, default=0, help="seeds the env, the networks and the buffer")
+    a("--seeds", type=seed_list, default=None,
+      help="run a grid over seeds: a count K (seeds 0..K-1) or a comma-separated list")
+    a("--workers", type=positive(int), default=1, help="grid runs in parallel, each a process with --threads threads")
     a("--eval-every", type=positive(int), default=5000, help="evaluate the deterministic policy every this many steps")
     a("--eval-episodes", type=positive(int), default=10, help="episodes per evaluation")
     a("--log-every", type=positive(int), default=1000, help="steps between progress.csv rows")
@@ -351,9 +357,306 @@ def truncate_csv(path, step):
         csv.writer(f).writerows(keep)
 
 
+# --- grids ----------------------------------------------------------------------------------------
+
+def replay_list(text):
+    """--replay: one strategy, a comma-separated list, or 'all'."""
+    names = list(STRATEGIES) if text == "all" else [t.strip() for t in text.split(",") if t.strip()]
+    unknown = [t for t in names if t not in STRATEGIES]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (choose from {', '.join(STRATEGIES)}, "
+                                         "a comma-separated list of them, or 'all')")
+    return names
+
+
+def seed_list(text):
+    """--seeds: a count K (seeds 0..K-1) or a comma-separated list of seeds."""
+    try:
+        seeds = list(range(int(text))) if "," not in text else [int(t) for t in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a count or a comma-separated list of seeds; got {text!r}")
+    if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"expected at least one distinct seed >= 0; got {text!r}")
+    return seeds
+
+
+# --- reporting: Table I, Fig. 2, Fig. 3 and the controller's diagnostics --------------------------
+
+# Table I of the paper (MASAC base; mean ± std over seeds), SPEC.md section 8
+PAPER = {
+    "pusher": {"pcper": "-30.4 ± 5.5", "refer": "-34.9 ± 6.1", "is": "-35.6 ± 6", "uniform": "43 ± 9.1 (sign missing)"},
+    "halfcheetah": {"pcper": "4900 ± 711", "refer": "4200 ± 809", "is": "3600 ± 721", "uniform": "2750 ± 783"},
+    "hopper": {"pcper": "882 ± 130", "refer": "742 ± 300", "is": "695 ± 200", "uniform": "390 ± 250"},
+    "spread": {"pcper": "-8.4 ± 2.1", "refer": "-10.1 ± 2.4", "is": "-12.3 ± 2.3", "uniform": "-14.4 ± 4"},
+    "multiwalker": {"pcper": "221 ± 16", "refer": "205 ± 40", "is": "201 ± 43", "uniform": "168 ± 51"},
+}
+# the aggregation over agents that the paper's figures fit (SPEC.md section 8)
+AGGREGATION = {"spread": "mean", "multiwalker": "sum", "halfcheetah": "mean", "hopper": "mean", "pusher": "mean"}
+BASELINES = ("uniform", "is", "refer")  # what PC-PER is compared with in Table I
+LAST_EVALS = 5  # "final" return: the mean of each run's last 5 evaluations
+
+
+def load_runs(runs_dir):
+    """Every run folder under runs_dir (any depth) with config.json and progress.csv."""
+    runs = []
+    for root, _, files in sorted(os.walk(runs_dir)):
+        if "config.json" not in files or "progress.csv" not in files:
+            continue
+        with open(os.path.join(root, "config.json")) as f:
+            config = json.load(f)
+        with open(os.path.join(root, "progress.csv"), newline="") as f:
+            rows = list(csv.DictReader(f))
+        runs.append(dict(dir=root, env=config["env"], replay=config["replay"], seed=config["seed"],
+                         steps=config["steps"], rows=rows))
+    return runs
+
+
+def evaluations(run, aggregation):
+    """The run's evaluations: steps (k,) and returns (k,), one per distinct eval_step."""
+    seen = {}
+    for r in run["rows"]:
+        if r["eval_step"]:
+            seen[int(r["eval_step"])] = float(r[f"eval_return_{aggregation}"])
+    steps = sorted(seen)
+    return np.array(steps), np.array([seen[s] for s in steps])
+
+
+def final_return(run, aggregation, last=LAST_EVALS):
+    _, returns = evaluations(run, aggregation)
+    return float(returns[-last:].mean()) if len(returns) else float("nan")
+
+
+def improvement(ours, best):
+    """Relative improvement of ours over best, as a fraction of |best| (positive: ours is higher)."""
+    return (ours - best) / abs(best)
+
+
+def bootstrap_interval(a, b, resamples=10_000, level=0.95, seed=0):
+    """Percentile bootstrap interval of mean(a) - mean(b), resampling each group with replacement."""
+    rng = np.random.default_rng(seed)
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    diffs = (rng.choice(a, (resamples, len(a))).mean(1) - rng.choice(b, (resamples, len(b))).mean(1))
+    return tuple(np.quantile(diffs, [(1 - level) / 2, (1 + level) / 2]))
+
+
+def summarize(runs):
+    """{env: {replay: final returns of its seeds}}, with the env's aggregation over agents."""
+    table = {}
+    for run in runs:
+        table.setdefault(run["env"], {}).setdefault(run["replay"], []).append(
+            final_return(run, AGGREGATION[run["env"]]))
+    return table
+
+
+def table_markdown(runs):
+    """Table I's layout from measured runs, with the paper's figures and PC-PER's improvement."""
+    table = summarize(runs)
+    strategies = [s for s in STRATEGIES if any(s in t for t in table.values())]
+    budgets = {env: sorted({r["steps"] for r in runs if r["env"] == env}) for env in table}
+    lines = [f"Final evaluation return: per run, the mean of its last {LAST_EVALS} evaluations of the "
+             "deterministic policy; then mean ± std over seeds (n seeds). Aggregation over agents as in "
+             "SPEC.md §8: the mean for spread and the MaMuJoCo tasks, the sum for multiwalker.", "",
+             "| task | budget | agents | " + " | ".join(strategies) + " |",
+             "|---|---|---|" + "---|" * len(strategies)]
+    gains = []
+    for env, by_replay in table.items():
+        cells = []
+        for s in strategies:
+            v = np.array(by_replay.get(s, []))
+            cell = f"{v.mean():.2f} ± {v.std(ddof=1) if len(v) > 1 else 0:.2f} (n={len(v)})" if len(v) else "–"
+            if s in PAPER.get(env, {}):
+                cell += f"<br>paper: {PAPER[env][s]}"
+            cells.append(cell)
+        lines.append(f"| {env} | {'/'.join(str(b) for b in budgets[env])} | {AGGREGATION[env]} | " + " | ".join(cells) + " |")
+    lines += ["", "PC-PER against the strongest baseline (uniform, IS, ReF-ER) per task; the interval is a 95% "
+              "percentile bootstrap of the difference of means over seeds:", ""]
+    for env, by_replay in table.items():
+        present = [b for b in BASELINES if by_replay.get(b)]
+        if "pcper" not in by_replay or not present:
+            continue
+        best = max(present, key=lambda b: np.mean(by_replay[b]))
+        ours, theirs = np.mean(by_replay["pcper"]), np.mean(by_replay[best])
+        gain = improvement(ours, theirs)
+        gains.append(gain)
+        low, high = bootstrap_interval(by_replay["pcper"], by_replay[best])
+        verdict = "a clear difference" if low > 0 or high < 0 else "within noise"
+        lines.append(f"- {env}: PC-PER {ours:.2f} vs {best} {theirs:.2f}: {100 * gain:+.1f}% "
+                     f"(difference {ours - theirs:+.2f}, 95% interval [{low:+.2f}, {high:+.2f}]: {verdict})")
+    if gains:
+        lines.append(f"- average improvement over the strongest baseline: {100 * np.mean(gains):+.1f}% "
+                     "(the paper reports +14.6%)")
+    return "\n".join(lines) + "\n"
+
+
+def plot_curves(runs, env, strategies, path, title):
+    """Evaluation return against steps: the mean over seeds and a ±std band, one colour per strategy."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    aggregation = AGGREGATION[env]
+    for s in strategies:
+        curves = [evaluations(r, aggregation) for r in runs if r["env"] == env and r["replay"] == s]
+        curves = [c for c in curves if len(c[0])]
+        if not curves:
+            continue
+        k = min(len(c[0]) for c in curves)  # the steps every seed reached
+        steps, returns = curves[0][0][:k], np.array([c[1][:k] for c in curves])
+        mean, std = returns.mean(0), returns.std(0)
+        ax.plot(steps, mean, label=f"{s} (n={len(curves)})")
+        ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel(f"evaluation return ({aggregation} over agents)")
+    ax.set_title(title)
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_diagnostics(runs, env, path):
+    """PC-PER's controller over training: zeta and zeta_eff, window fraction, median drift, replay age."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    panels = [("zeta", "ζ and ζ_eff", True), ("window_frac", "window fraction", False),
+              ("median_drift", "median cached drift", True), ("replay_age", "replay age (steps)", False)]
+    fig, axes = plt.subplots(2, 2, figsize=(10, 6.5), sharex=True)
+    for ax, (column, label, log) in zip(axes.flat, panels):
+        for run in (r for r in runs if r["env"] == env and r["replay"] == "pcper"):
+            rows = [r for r in run["rows"] if r[column]]
+            steps = [int(r["step"]) for r in rows]
+            line, = ax.plot(steps, [float(r[column]) for r in rows], label=f"seed {run['seed']}")
+            if column == "zeta":
+                ax.plot(steps, [float(r["zeta_eff"]) for r in rows], ls="--", color=line.get_color())
+        ax.set_ylabel(label + (" (log)" if log else ""))
+        if log:
+            ax.set_yscale("log")
+        if column == "window_frac":
+            ax.set_ylim(0, 1.05)
+        ax.grid(alpha=0.3)
+    for ax in axes[1]:
+        ax.set_xlabel("environment steps")
+    axes[0, 0].legend(fontsize=8, title="solid ζ, dashed ζ_eff", title_fontsize=8)
+    fig.suptitle(f"PC-PER's controller on {env}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def report(runs_dir, out):
+    """Write table.md and, per task, curves, ablation and diagnostics PNGs from the runs in runs_dir."""
+    runs = load_runs(runs_dir)
+    if not runs:
+        raise SystemExit(f"report: no runs (config.json + progress.csv) under {runs_dir}")
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(out, "table.md"), "w") as f:
+        f.write(table_markdown(runs))
+    envs = sorted({r["env"] for r in runs})
+    for env in envs:
+        suffix = "" if len(envs) == 1 else f"_{env}"
+        plot_curves(runs, env, list(STRATEGIES), os.path.join(out, f"curves{suffix}.png"),
+                    f"{env}: evaluation return (Fig. 2)")
+        plot_curves(runs, env, ["pcper", "pc", "per", "uniform"], os.path.join(out, f"ablation{suffix}.png"),
+                    f"{env}: ablation (Fig. 3)")
+        if any(r["replay"] == "pcper" and r["env"] == env for r in runs):
+            plot_diagnostics(runs, env, os.path.join(out, f"diagnostics{suffix}.png"))
+    return out
+
+
+def strip_flags(argv, names):
+    """argv without the given flags and their values (as --flag VALUE or --flag=VALUE)."""
+    out, skip = [], False
+    for token in argv:
+        if skip:
+            skip = False
+        elif token in names:
+            skip = True
+        elif token.split("=", 1)[0] not in names:
+            out.append(token)
+    return out
+
+
+def checkpoint_step(run_dir):
+    path = os.path.join(run_dir, "checkpoint.pt")
+    return torch.load(path, weights_only=False)["step"] if os.path.isfile(path) else 0
+
+
+def find_run(args):
+    """An earlier run folder of this exact experiment (any budget), or None."""
+    config = single_run_config(args)
+    prefix = f"{args.env}__{args.replay}__{args.seed}__"
+    if not os.path.isdir(args.runs_dir):
+        return None
+    for name in sorted(os.listdir(args.runs_dir)):
+        path = os.path.join(args.runs_dir, name, "config.json")
+        if name.startswith(prefix) and os.path.isfile(path):
+            with open(path) as f:
+                saved = json.load(f)
+            saved["env_option"] = [list(o) for o in saved["env_option"]]
+            if {k: v for k, v in saved.items() if k != "steps"} == {k: v for k, v in config.items() if k != "steps"}:
+                return os.path.join(args.runs_dir, name)
+    return None
+
+
+def single_run_config(args):
+    """What config.json records: every setting of one run (not how it was launched)."""
+    config = {k: v for k, v in vars(args).items() if k not in ("resume", "stop_at", "progress", "seeds", "workers")}
+    config["env_option"] = [list(o) for o in config["env_option"]]
+    return config
+
+
+def run_grid(parser, args, argv):
+    """Every strategy x seed of the grid, one run folder each: complete runs are skipped,
+    interrupted ones resumed; then the report. Returns the report folder."""
+    jobs, base = [], strip_flags(argv, ("--replay", "--seeds", "--seed", "--workers"))
+    for replay in args.replay:
+        for seed in (args.seeds if args.seeds is not None else [args.seed]):
+            job = base + ["--replay", replay, "--seed", str(seed)]
+            job_args = parser.parse_args(job)
+            job_args.replay = replay
+            check_args(parser, job_args)
+            existing = find_run(job_args)
+            done = checkpoint_step(existing) if existing else 0
+            if existing and done >= job_args.steps:
+                print(f"skip {existing}: complete ({done} steps)", file=sys.stderr)
+                continue
+            jobs.append(["--resume", existing, "--steps", str(job_args.steps)] if existing else job)
+    if args.workers * args.threads > (os.cpu_count() or 1):
+        print(f"warning: {args.workers} workers x {args.threads} threads exceed the {os.cpu_count()} cores",
+              file=sys.stderr)
+    print(f"grid: {len(jobs)} run(s) to do, {args.workers} at a time", file=sys.stderr)
+    if args.workers == 1:
+        for job in jobs:
+            main(job)
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+        command = lambda job: subprocess.run([sys.executable, os.path.abspath(__file__), *job, "--no-progress"]).returncode
+        with ThreadPoolExecutor(args.workers) as pool:
+            failed = [job for job, code in zip(jobs, pool.map(command, jobs)) if code != 0]
+        if failed:
+            raise SystemExit(f"grid: {len(failed)} run(s) failed: {failed}")
+    return report(args.runs_dir, os.path.join(args.runs_dir, "report"))
+
+
 def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["report"]:
+        p = Parser(prog="run.py report", description="Table I, Fig. 2, Fig. 3 and diagnostics from measured runs")
+        p.add_argument("runs_dir", help="a folder of run folders (searched recursively)")
+        p.add_argument("--out", default=None, help="where to write (default: RUNS_DIR/report)")
+        a = p.parse_args(argv[1:])
+        if not os.path.isdir(a.runs_dir):
+            p.error(f"{a.runs_dir}: not a folder")
+        out = report(a.runs_dir, a.out or os.path.join(a.runs_dir, "report"))
+        print(f"report written to {out}", file=sys.stderr)
+        return out
     parser = build_parser()
     args = parser.parse_args(argv)
+    if not args.resume and (len(args.replay) > 1 or args.seeds is not None):
+        return run_grid(parser, args, argv)
+    args.replay = args.replay[0]
     if args.resume:
         run_dir = args.resume
         if not all(os.path.isfile(os.path.join(run_dir, f)) for f in ("config.json", "checkpoint.pt")):
@@ -362,14 +665,14 @@ def main(argv=None):
             saved = json.load(f)
         saved["env_option"] = [tuple(o) for o in saved["env_option"]]
         args = argparse.Namespace(**{**saved, "steps": args.steps or saved["steps"], "stop_at": args.stop_at,
-                                     "progress": args.progress, "resume": run_dir})
+                                     "progress": args.progress, "resume": run_dir, "seeds": None, "workers": 1})
     else:
         check_args(parser, args)
         stamp = time.strftime("%Y%m%d-%H%M%S")
         run_dir = os.path.join(args.runs_dir, f"{args.env}__{args.replay}__{args.seed}__{stamp}")
         os.makedirs(run_dir, exist_ok=False)
         with open(os.path.join(run_dir, "config.json"), "w") as f:
-            json.dump({k: v for k, v in vars(args).items() if k not in ("resume", "stop_at", "progress")}, f, indent=1)
+            json.dump(single_run_config(args), f, indent=1)
 
     run = Run(args, run_dir)
     if args.resume:
