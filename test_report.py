@@ -1,0 +1,121 @@
+"""Grids and reports: expansion of --replay/--seeds, skipping and resuming, aggregation on synthetic
+progress.csv files with known means and stds, the improvement metric, and the plots."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import run
+from test_run import HERE, TINY, rows
+
+
+def test_grid_expansion():
+    assert run.replay_list("all") == list(run.STRATEGIES)
+    assert run.replay_list("pcper,uniform") == ["pcper", "uniform"]
+    assert run.seed_list("5") == [0, 1, 2, 3, 4]
+    assert run.seed_list("0,3,7") == [0, 3, 7]
+    for bad in ("pcper,prioritized", ""):
+        with pytest.raises(Exception, match="invalid choice"):
+            run.replay_list(bad)
+    for bad in ("x", "1,1", "-2,3", "0"):
+        with pytest.raises(Exception, match="seed"):
+            run.seed_list(bad)
+
+
+def test_strip_flags_removes_grid_flags_in_both_forms():
+    argv = ["--env", "spread", "--replay", "all", "--seeds=3", "--seed", "1", "--workers", "2", "--steps", "9"]
+    assert run.strip_flags(argv, ("--replay", "--seeds", "--seed", "--workers")) == ["--env", "spread", "--steps", "9"]
+
+
+def test_grid_runs_skips_complete_and_resumes_interrupted(tmp_path):
+    flags = [*TINY, "--runs-dir", str(tmp_path), "--steps", "100"]
+    stopped = run.main([*flags, "--replay", "uniform", "--seed", "1", "--stop-at", "60"])  # interrupted
+    run.main([*flags, "--replay", "pcper,uniform", "--seeds", "0,1"])
+    folders = sorted(p.name for p in tmp_path.iterdir() if p.name != "report")
+    assert [f.rsplit("__", 1)[0] for f in folders] == ["spread__pcper__0", "spread__pcper__1",
+                                                        "spread__uniform__0", "spread__uniform__1"]
+    assert rows(stopped)[-1]["step"] == "100"  # resumed in its own folder, not started again
+    assert (tmp_path / "report" / "table.md").exists()
+    mtimes = {f: os.path.getmtime(tmp_path / f / "progress.csv") for f in folders}
+    run.main([*flags, "--replay", "pcper,uniform", "--seeds", "0,1"])  # everything complete: nothing runs
+    assert mtimes == {f: os.path.getmtime(tmp_path / f / "progress.csv") for f in folders}
+
+
+def test_grid_with_workers_runs_processes(tmp_path):
+    proc = subprocess.run([sys.executable, os.path.join(HERE, "run.py"), *TINY, "--runs-dir", str(tmp_path),
+                           "--steps", "60", "--replay", "uniform", "--seeds", "2", "--workers", "2"],
+                          cwd=HERE, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert len([p for p in tmp_path.iterdir() if p.name.startswith("spread__uniform__")]) == 2
+
+
+def fake_run(root, env, replay, seed, evals, steps=1000):
+    """A run folder whose evaluations (mean over agents) are `evals`, every 100 steps."""
+    folder = root / f"{env}__{replay}__{seed}__x"
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps(dict(env=env, replay=replay, seed=seed, steps=steps)))
+    with open(folder / "progress.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["step", "eval_step", "eval_return_mean", "eval_return_sum", "zeta", "zeta_eff",
+                    "window_frac", "median_drift", "replay_age"])
+        for k, value in enumerate(evals):
+            for step in (100 * k + 50, 100 * (k + 1)):  # two rows per evaluation, as with --log-every
+                w.writerow([step, 100 * (k + 1), value, 3 * value, 0.1, 0.2, 0.5, 0.05, 40])
+
+
+def test_report_aggregates_last_five_evaluations_over_seeds(tmp_path):
+    # final return per run: the mean of its last 5 evaluations
+    fake_run(tmp_path, "spread", "pcper", 0, [-30, -20, -10, -10, -10, -10, -10])  # final -10
+    fake_run(tmp_path, "spread", "pcper", 1, [-30, -12, -12, -12, -12, -12])       # final -12
+    fake_run(tmp_path, "spread", "uniform", 0, [-20] * 6)
+    fake_run(tmp_path, "spread", "uniform", 1, [-16] * 6)
+    fake_run(tmp_path, "spread", "is", 0, [-25] * 6)
+    table = run.summarize(run.load_runs(tmp_path))
+    assert sorted(table["spread"]["pcper"]) == [-12.0, -10.0]
+    text = run.table_markdown(run.load_runs(tmp_path))
+    assert f"-11.00 ± {np.std([-10, -12], ddof=1):.2f} (n=2)" in text
+    assert "-18.00 ± 2.83 (n=2)" in text and "paper: -8.4 ± 2.1" in text
+    # PC-PER -11 against the strongest baseline, uniform at -18: (-11 - -18) / 18 = +38.9%
+    assert "vs uniform -18.00: +38.9%" in text and "average improvement over the strongest baseline: +38.9%" in text
+
+
+def test_multiwalker_uses_the_sum_over_agents(tmp_path):
+    fake_run(tmp_path, "multiwalker", "pcper", 0, [10] * 5)
+    assert run.summarize(run.load_runs(tmp_path))["multiwalker"]["pcper"] == [30.0]
+
+
+def test_improvement_metric_by_hand():
+    assert run.improvement(-8.4, -10.1) == pytest.approx(1.7 / 10.1)
+    assert run.improvement(4900, 4200) == pytest.approx(700 / 4200)
+    assert run.improvement(90, 100) == pytest.approx(-0.1)
+
+
+def test_bootstrap_interval_covers_the_true_difference():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(3, 1, 400), rng.normal(1, 1, 400)
+    low, high = run.bootstrap_interval(a, b)
+    assert low < 2 < high and high - low < 0.5
+    low, high = run.bootstrap_interval([1.0, 2.0, 3.0], [1.5, 2.5, 2.0])
+    assert low < 0 < high  # three noisy seeds each: not a clear difference
+
+
+def test_report_writes_every_figure(tmp_path):
+    for replay in ("pcper", "pc", "per", "uniform"):
+        for seed in range(2):
+            fake_run(tmp_path / "runs", "spread", replay, seed, list(np.linspace(-25, -10, 8) + seed))
+    out = run.main(["report", str(tmp_path / "runs"), "--out", str(tmp_path / "out")])
+    assert "| spread |" in open(os.path.join(out, "table.md")).read()
+    for name in ("curves.png", "ablation.png", "diagnostics.png"):
+        with open(os.path.join(out, name), "rb") as f:
+            assert f.read(8) == b"\x89PNG\r\n\x1a\n" and os.path.getsize(os.path.join(out, name)) > 10_000
+
+
+def test_report_of_an_empty_folder_says_so(tmp_path):
+    proc = subprocess.run([sys.executable, os.path.join(HERE, "run.py"), "report", str(tmp_path)], cwd=HERE,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "no runs" in proc.stderr and "Traceback" not in proc.stderr
