@@ -83,6 +83,8 @@ def build_parser():
     a("--seeds", type=seed_list, default=None,
       help="run a grid over seeds: a count K (seeds 0..K-1) or a comma-separated list")
     a("--workers", type=positive(int), default=1, help="grid runs in parallel, each a process with --threads threads")
+    a("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+      help="run the grid's runs as tasks on a Ray cluster at ADDRESS (no address: start a local Ray instance)")
     a("--eval-every", type=positive(int), default=5000, help="evaluate the deterministic policy every this many steps")
     a("--eval-episodes", type=positive(int), default=10, help="episodes per evaluation")
     a("--log-every", type=positive(int), default=1000, help="steps between progress.csv rows")
@@ -610,7 +612,10 @@ def single_run_config(args):
 def run_grid(parser, args, argv):
     """Every strategy x seed of the grid, one run folder each: complete runs are skipped,
     interrupted ones resumed; then the report. Returns the report folder."""
-    jobs, base = [], strip_flags(argv, ("--replay", "--seeds", "--seed", "--workers"))
+    # absolute paths: a worker process or Ray task may start elsewhere
+    args.runs_dir = os.path.abspath(args.runs_dir)
+    jobs, base = [], strip_flags(argv, ("--replay", "--seeds", "--seed", "--workers", "--ray", "--runs-dir"))
+    base += ["--runs-dir", args.runs_dir]
     for replay in args.replay:
         for seed in (args.seeds if args.seeds is not None else [args.seed]):
             job = base + ["--replay", replay, "--seed", str(seed)]
@@ -626,18 +631,38 @@ def run_grid(parser, args, argv):
     if args.workers * args.threads > (os.cpu_count() or 1):
         print(f"warning: {args.workers} workers x {args.threads} threads exceed the {os.cpu_count()} cores",
               file=sys.stderr)
-    print(f"grid: {len(jobs)} run(s) to do, {args.workers} at a time", file=sys.stderr)
-    if args.workers == 1:
+    where = f"on Ray ({args.ray})" if args.ray else f"{args.workers} at a time"
+    print(f"grid: {len(jobs)} run(s) to do, {where}", file=sys.stderr)
+    commands = [[sys.executable, os.path.abspath(__file__), *job, "--no-progress"] for job in jobs]
+    if args.ray:
+        codes = run_on_ray(commands, args.ray, args.threads)
+    elif args.workers > 1:
+        from concurrent.futures import ThreadPoolExecutor
+        with ThreadPoolExecutor(args.workers) as pool:
+            codes = list(pool.map(lambda c: subprocess.run(c).returncode, commands))
+    else:
         for job in jobs:
             main(job)
-    else:
-        from concurrent.futures import ThreadPoolExecutor
-        command = lambda job: subprocess.run([sys.executable, os.path.abspath(__file__), *job, "--no-progress"]).returncode
-        with ThreadPoolExecutor(args.workers) as pool:
-            failed = [job for job, code in zip(jobs, pool.map(command, jobs)) if code != 0]
-        if failed:
-            raise SystemExit(f"grid: {len(failed)} run(s) failed: {failed}")
+        codes = [0] * len(jobs)
+    failed = [job for job, code in zip(jobs, codes) if code != 0]
+    if failed:
+        raise SystemExit(f"grid: {len(failed)} run(s) failed: {failed}")
     return report(args.runs_dir, os.path.join(args.runs_dir, "report"))
+
+
+def run_on_ray(commands, address, threads):
+    """Each command as a Ray task holding `threads` CPUs; returns their exit codes. On a cluster
+    of several machines, the project and --runs-dir must sit at the same path on every node."""
+    try:
+        import ray
+    except ImportError:
+        raise SystemExit('--ray needs Ray: pip install ".[ray]"')
+    ray.init(address=None if address == "local" else address, include_dashboard=False, log_to_driver=False)
+    try:
+        task = ray.remote(num_cpus=threads)(lambda command: subprocess.run(command).returncode)
+        return ray.get([task.remote(c) for c in commands])
+    finally:
+        ray.shutdown()
 
 
 def main(argv=None):

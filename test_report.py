@@ -54,6 +54,19 @@ def test_grid_with_workers_runs_processes(tmp_path):
     assert len([p for p in tmp_path.iterdir() if p.name.startswith("spread__uniform__")]) == 2
 
 
+def test_grid_on_a_local_ray_instance(tmp_path):
+    pytest.importorskip("ray")
+    run_dirs = tmp_path / "runs"
+    proc = subprocess.run([sys.executable, os.path.join(HERE, "run.py"), *TINY, "--runs-dir", str(run_dirs),
+                           "--steps", "60", "--replay", "pcper,uniform", "--ray"],
+                          cwd=HERE, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    names = sorted(p.name.rsplit("__", 1)[0] for p in run_dirs.iterdir() if p.name != "report")
+    assert names == ["spread__pcper__0", "spread__uniform__0"]
+    assert all(rows(run_dirs / p)[-1]["step"] == "60" for p in os.listdir(run_dirs) if p != "report")
+    assert (run_dirs / "report" / "table.md").exists()
+
+
 def fake_run(root, env, replay, seed, evals, steps=1000):
     """A run folder whose evaluations (mean over agents) are `evals`, every 100 steps."""
     folder = root / f"{env}__{replay}__{seed}__x"
