@@ -604,7 +604,7 @@ def find_run(args):
 
 def single_run_config(args):
     """What config.json records: every setting of one run (not how it was launched)."""
-    config = {k: v for k, v in vars(args).items() if k not in ("resume", "stop_at", "progress", "seeds", "workers")}
+    config = {k: v for k, v in vars(args).items() if k not in ("resume", "stop_at", "progress", "seeds", "workers", "ray")}
     config["env_option"] = [list(o) for o in config["env_option"]]
     return config
 
@@ -690,7 +690,8 @@ def main(argv=None):
             saved = json.load(f)
         saved["env_option"] = [tuple(o) for o in saved["env_option"]]
         args = argparse.Namespace(**{**saved, "steps": args.steps or saved["steps"], "stop_at": args.stop_at,
-                                     "progress": args.progress, "resume": run_dir, "seeds": None, "workers": 1})
+                                     "progress": args.progress, "resume": run_dir, "seeds": None, "workers": 1,
+                                     "ray": None})
     else:
         check_args(parser, args)
         stamp = time.strftime("%Y%m%d-%H%M%S")
