@@ -52,7 +52,7 @@ def test_spread_settings_and_paper_defaults():
     assert (e.n_agents, e.obs_dims, e.act_dims, e.state_dim) == (3, [18] * 3, [5] * 3, 54)
     args = run.build_parser().parse_args([])
     assert (args.env, args.replay, args.batch_size, args.buffer_size, args.learning_starts) == \
-        ("spread", "pcper", 128, 5_000_000, 5000)
+        ("spread", ["pcper"], 128, 5_000_000, 5000)
     assert (args.lr, args.tau, args.zeta_target, args.kappa, args.hidden) == (1e-3, 0.005, 0.04, 3.0, 256)
 
 
