@@ -455,8 +455,10 @@ def table_markdown(runs):
     table = summarize(runs)
     strategies = [s for s in STRATEGIES if any(s in t for t in table.values())]
     budgets = {env: sorted({r["steps"] for r in runs if r["env"] == env}) for env in table}
+    averaged = sorted({min(LAST_EVALS, len(evaluations(r, "mean")[0])) for r in runs})
     lines = [f"Final evaluation return: per run, the mean of its last {LAST_EVALS} evaluations of the "
-             "deterministic policy; then mean ± std over seeds (n seeds). Aggregation over agents as in "
+             f"deterministic policy (fewer where a run has fewer; here {'/'.join(map(str, averaged))}); then "
+             "mean ± std over seeds (n seeds; no std for n = 1). Aggregation over agents as in "
              "SPEC.md §8: the mean for spread and the MaMuJoCo tasks, the sum for multiwalker.", "",
              "| task | budget | agents | " + " | ".join(strategies) + " |",
              "|---|---|---|" + "---|" * len(strategies)]
@@ -465,7 +467,10 @@ def table_markdown(runs):
         cells = []
         for s in strategies:
             v = np.array(by_replay.get(s, []))
-            cell = f"{v.mean():.2f} ± {v.std(ddof=1) if len(v) > 1 else 0:.2f} (n={len(v)})" if len(v) else "–"
+            if len(v) > 1:
+                cell = f"{v.mean():.2f} ± {v.std(ddof=1):.2f} (n={len(v)})"
+            else:
+                cell = f"{v[0]:.2f} (n=1)" if len(v) else "–"
             if s in PAPER.get(env, {}):
                 cell += f"<br>paper: {PAPER[env][s]}"
             cells.append(cell)
@@ -480,10 +485,14 @@ def table_markdown(runs):
         ours, theirs = np.mean(by_replay["pcper"]), np.mean(by_replay[best])
         gain = improvement(ours, theirs)
         gains.append(gain)
-        low, high = bootstrap_interval(by_replay["pcper"], by_replay[best])
-        verdict = "a clear difference" if low > 0 or high < 0 else "within noise"
+        if min(len(by_replay["pcper"]), len(by_replay[best])) < 2:
+            note = "one seed on a side: no interval, so no evidence either way"
+        else:
+            low, high = bootstrap_interval(by_replay["pcper"], by_replay[best])
+            verdict = "a clear difference" if low > 0 or high < 0 else "within noise"
+            note = f"95% interval [{low:+.2f}, {high:+.2f}]: {verdict}"
         lines.append(f"- {env}: PC-PER {ours:.2f} vs {best} {theirs:.2f}: {100 * gain:+.1f}% "
-                     f"(difference {ours - theirs:+.2f}, 95% interval [{low:+.2f}, {high:+.2f}]: {verdict})")
+                     f"(difference {ours - theirs:+.2f}, {note})")
     if gains:
         lines.append(f"- average improvement over the strongest baseline: {100 * np.mean(gains):+.1f}% "
                      "(the paper reports +14.6%)")

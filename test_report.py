@@ -97,6 +97,14 @@ def test_report_aggregates_last_five_evaluations_over_seeds(tmp_path):
     assert "vs uniform -18.00: +38.9%" in text and "average improvement over the strongest baseline: +38.9%" in text
 
 
+def test_one_seed_gives_no_interval_and_no_std(tmp_path):
+    fake_run(tmp_path, "spread", "pcper", 0, [-10] * 5)
+    fake_run(tmp_path, "spread", "uniform", 0, [-12] * 5)
+    text = run.table_markdown(run.load_runs(tmp_path))
+    assert "-10.00 (n=1)" in text and "±" not in text.split("paper")[0].split("|")[-2]
+    assert "no interval" in text and "clear difference" not in text
+
+
 def test_multiwalker_uses_the_sum_over_agents(tmp_path):
     fake_run(tmp_path, "multiwalker", "pcper", 0, [10] * 5)
     assert run.summarize(run.load_runs(tmp_path))["multiwalker"]["pcper"] == [30.0]
