@@ -289,7 +289,8 @@ class Run:
         batch = buf.sample(self.args.batch_size)
         mask = None
         if self.args.strict_window:
-            mask = buf.consistent(batch.idx, [learner.psi(i, o) for i, o in enumerate(batch.obs)])
+            _, psi_now = learner.act(batch.obs, deterministic=True)  # every agent in one stacked pass
+            mask = buf.consistent(batch.idx, psi_now)
             self.dropped.append(1.0 - float(mask.mean()))
         refer = self.args.replay == "refer"
         out = learner.update(batch, weights=batch.weights, mask=mask, far_fraction=buf.far_fraction() if refer else None)
