@@ -396,7 +396,7 @@ PAPER = {
 # the aggregation over agents that the paper's figures fit (SPEC.md section 8)
 AGGREGATION = {"spread": "mean", "multiwalker": "sum", "halfcheetah": "mean", "hopper": "mean", "pusher": "mean"}
 BASELINES = ("uniform", "is", "refer")  # what PC-PER is compared with in Table I
-LAST_EVALS = 5  # "final" return: the mean of each run's last 5 evaluations
+LAST_EVALS = 5  # "final" return: the mean of each run's last 5 evaluations after learning starts
 
 
 def load_runs(runs_dir):
@@ -410,7 +410,7 @@ def load_runs(runs_dir):
         with open(os.path.join(root, "progress.csv"), newline="") as f:
             rows = list(csv.DictReader(f))
         runs.append(dict(dir=root, env=config["env"], replay=config["replay"], seed=config["seed"],
-                         steps=config["steps"], rows=rows))
+                         steps=config["steps"], learning_starts=config.get("learning_starts", 0), rows=rows))
     return runs
 
 
@@ -425,8 +425,10 @@ def evaluations(run, aggregation):
 
 
 def final_return(run, aggregation, last=LAST_EVALS):
-    _, returns = evaluations(run, aggregation)
-    return float(returns[-last:].mean()) if len(returns) else float("nan")
+    """The mean of the run's last `last` evaluations among those after learning started."""
+    steps, returns = evaluations(run, aggregation)
+    returns = returns[steps > run["learning_starts"]][-last:]
+    return float(returns.mean()) if len(returns) else float("nan")
 
 
 def improvement(ours, best):
@@ -456,9 +458,10 @@ def table_markdown(runs):
     table = summarize(runs)
     strategies = [s for s in STRATEGIES if any(s in t for t in table.values())]
     budgets = {env: sorted({r["steps"] for r in runs if r["env"] == env}) for env in table}
-    averaged = sorted({min(LAST_EVALS, len(evaluations(r, "mean")[0])) for r in runs})
+    averaged = sorted({min(LAST_EVALS, int((evaluations(r, "mean")[0] > r["learning_starts"]).sum())) for r in runs})
     lines = [f"Final evaluation return: per run, the mean of its last {LAST_EVALS} evaluations of the "
-             f"deterministic policy (fewer where a run has fewer; here {'/'.join(map(str, averaged))}); then "
+             f"deterministic policy after learning starts (fewer where a run has fewer; here "
+             f"{'/'.join(map(str, averaged))}); then "
              "mean ± std over seeds (n seeds; no std for n = 1). Aggregation over agents as in "
              "SPEC.md §8: the mean for spread and the MaMuJoCo tasks, the sum for multiwalker.", "",
              "| task | budget | agents | " + " | ".join(strategies) + " |",

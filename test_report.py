@@ -105,6 +105,13 @@ def test_one_seed_gives_no_interval_and_no_std(tmp_path):
     assert "no interval" in text and "clear difference" not in text
 
 
+def test_final_return_ignores_evaluations_before_learning_starts(tmp_path):
+    fake_run(tmp_path, "spread", "pcper", 0, [-40, -30, -20, -10])  # evaluations at 100..400
+    (run_dir,) = run.load_runs(tmp_path)
+    run_dir["learning_starts"] = 250
+    assert run.final_return(run_dir, "mean") == -15.0  # the evaluations at 300 and 400
+
+
 def test_multiwalker_uses_the_sum_over_agents(tmp_path):
     fake_run(tmp_path, "multiwalker", "pcper", 0, [10] * 5)
     assert run.summarize(run.load_runs(tmp_path))["multiwalker"]["pcper"] == [30.0]
