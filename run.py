@@ -610,9 +610,15 @@ def find_run(args):
             with open(path) as f:
                 saved = json.load(f)
             saved["env_option"] = [list(o) for o in saved["env_option"]]
-            if {k: v for k, v in saved.items() if k != "steps"} == {k: v for k, v in config.items() if k != "steps"}:
+            if same_experiment(saved, config):
                 return os.path.join(args.runs_dir, name)
     return None
+
+
+def same_experiment(a, b):
+    """Two configs describe the same experiment: the budget may grow, and the folder may have moved."""
+    differ_freely = ("steps", "runs_dir")
+    return {k: v for k, v in a.items() if k not in differ_freely} == {k: v for k, v in b.items() if k not in differ_freely}
 
 
 def single_run_config(args):

@@ -46,6 +46,16 @@ def test_grid_runs_skips_complete_and_resumes_interrupted(tmp_path):
     assert mtimes == {f: os.path.getmtime(tmp_path / f / "progress.csv") for f in folders}
 
 
+def test_grid_resumes_runs_whose_folder_was_moved(tmp_path):
+    old, new = tmp_path / "old", tmp_path / "new"
+    stopped = run.main([*TINY, "--runs-dir", str(old), "--steps", "100", "--replay", "uniform", "--stop-at", "60"])
+    os.rename(old, new)
+    run.main([*TINY, "--runs-dir", str(new), "--steps", "100", "--replay", "uniform", "--seeds", "1"])
+    moved = new / os.path.basename(stopped)
+    assert sorted(p.name for p in new.iterdir()) == sorted([moved.name, "report"])
+    assert rows(str(moved))[-1]["step"] == "100"
+
+
 def test_grid_with_workers_runs_processes(tmp_path):
     proc = subprocess.run([sys.executable, os.path.join(HERE, "run.py"), *TINY, "--runs-dir", str(tmp_path),
                            "--steps", "60", "--replay", "uniform", "--seeds", "2", "--workers", "2"],
