@@ -10,6 +10,8 @@ the 128 sampled rows. `uniform` is sample(128) alone.
 
 import argparse
 import copy
+import math
+import os
 import time
 
 import numpy as np
@@ -18,29 +20,41 @@ from torch import nn
 from torch.distributions import Normal
 from torch.distributions.transforms import TanhTransform
 
+import run
 from masac import LOG_STD_MAX, LOG_STD_MIN, MASAC
-from pcper import ReplayBuffer
+from pcper import STRATEGIES, ReplayBuffer
 
 AGENTS, OBS, ACT, STATE, BATCH = 3, 18, 5, 54, 128
 
 
-def filled_buffer(strategy, rows, seed=0):
-    """A full buffer whose rows carry drift spread over several orders of magnitude."""
+def fill(buf, seed=0, chunk=100_000):
+    """Fill buf to capacity with random rows whose cached drift spreads over several orders of
+    magnitude, and exponential priorities. One random chunk is added again and again: the contents
+    do not change what the buffer costs, and generating fresh noise would dominate the fill time."""
     rng = np.random.default_rng(seed)
-    buf = ReplayBuffer([OBS] * AGENTS, [ACT] * AGENTS, STATE, rows, strategy=strategy, seed=seed)
-    chunk = min(rows, 100_000)
-    for start in range(0, rows, chunk):
-        n = min(chunk, rows - start)
-        f = lambda *shape: rng.standard_normal((n, *shape), dtype=np.float32)
-        psi = [dict(mean=f(ACT), log_std=f(ACT) * 0.1 - 1, u=f(ACT)) for _ in range(AGENTS)]
-        buf.add([f(OBS) for _ in range(AGENTS)], [np.tanh(f(ACT)) for _ in range(AGENTS)], f(AGENTS),
-                [f(OBS) for _ in range(AGENTS)], f(STATE), f(STATE), np.zeros(n, bool), psi)
-        # the current policy's mean moved by a log-uniform amount per row: drift from 1e-5 to 10
-        scale = 10 ** rng.uniform(-3, 0.5, (n, 1)).astype(np.float32)
-        idx = np.arange(start, start + n)
-        buf.update_drift(idx, [dict(mean=p["mean"] + scale * f(ACT) * 0.4, log_std=p["log_std"]) for p in psi])
-    buf.update_priorities(np.arange(rows), rng.exponential(1.0, rows))
+    n = min(chunk, buf.capacity)
+    f = lambda *shape: rng.standard_normal((n, *shape), dtype=np.float32)
+    obs, next_obs = [f(o) for o in buf.obs_dims], [f(o) for o in buf.obs_dims]
+    act = [np.tanh(f(a)) for a in buf.act_dims]
+    rew, state, next_state = f(len(buf.obs_dims)), f(buf.state_dim), f(buf.state_dim)
+    psi = [dict(mean=f(a), log_std=f(a) * 0.1 - 1, u=f(a)) for a in buf.act_dims]
+    # the current policy's mean moved by a log-uniform amount per row: drift from 1e-5 to 10
+    scale = 10 ** rng.uniform(-3, 0.5, (n, 1)).astype(np.float32)
+    psi_new = [dict(mean=p["mean"] + scale * f(a) * 0.4, log_std=p["log_std"]) for p, a in zip(psi, buf.act_dims)]
+    head = lambda xs, m: [x[:m] for x in xs]
+    heads = lambda ps, m: [{k: v[:m] for k, v in p.items()} for p in ps]
+    while buf.size < buf.capacity:
+        start, m = buf.size, min(n, buf.capacity - buf.size)
+        buf.add(head(obs, m), head(act, m), rew[:m], head(next_obs, m), state[:m], next_state[:m],
+                np.zeros(m, bool), heads(psi, m))
+        buf.update_drift(np.arange(start, start + m), heads(psi_new, m))
+    buf.update_priorities(np.arange(buf.size), rng.exponential(1.0, buf.size))
     return buf
+
+
+def filled_buffer(strategy, rows, seed=0):
+    """A full Simple Spread-shaped buffer (3 agents)."""
+    return fill(ReplayBuffer([OBS] * AGENTS, [ACT] * AGENTS, STATE, rows, strategy=strategy, seed=seed), seed)
 
 
 def time_loop(buf, iters, full):
@@ -261,13 +275,234 @@ def bench_masac(iters, hidden):
     print(f"  one 2048x2048 fp32 matmul, 1 thread: {matmul_gflops():.1f} GFLOP/s")
 
 
+# --- Section IV.C: what each strategy costs a training run ----------------------------------
+
+def make_run(strategy, agents, rows, hidden, refresh_rows=256):
+    """A run.Run on Simple Spread with `agents` agents and the paper's settings, learning from step 1,
+    its buffer filled to `rows` rows. It never evaluates, logs or checkpoints."""
+    never = str(10 ** 12)
+    parser = run.build_parser()
+    args = parser.parse_args(["--env", "spread", "--env-option", f"N={agents}", "--replay", strategy,
+                              "--buffer-size", str(rows), "--hidden", str(hidden), "--refresh-rows", str(refresh_rows),
+                              "--learning-starts", "0", "--steps", never, "--eval-every", never,
+                              "--log-every", never, "--checkpoint-every", never, "--no-progress"])
+    args.replay = args.replay[0]
+    run.check_args(parser, args)
+    r = run.Run(args, run_dir=None)
+    r.save = lambda: None  # nothing is written
+    fill(r.buffer)
+    return r
+
+
+def timed(fn, spent):
+    """fn, appending the seconds of each call to spent."""
+    def wrapper(*args, **kwargs):
+        start = time.perf_counter()
+        out = fn(*args, **kwargs)
+        spent.append(time.perf_counter() - start)
+        return out
+    return wrapper
+
+
+def one_transition(r):
+    """A transition of r's env, to add once per update as training does."""
+    obs, state = r.env.reset(seed=0)
+    actions, psi = r.learner.act(obs)
+    next_obs, next_state, rew, terminated, _ = r.env.step(actions)
+    return obs, actions, rew, next_obs, state, next_state, terminated, psi
+
+
+def time_learn(r, iters):
+    """Median seconds per training update of the replay side (one add, then everything Run.learn
+    does besides the MASAC update: controller, sample, priority and drift updates, ReF-ER's flags,
+    the drift refresh) and of the MASAC update, both taken from the same calls."""
+    spent, totals = [], []
+    update = r.learner.update
+    r.learner.update = timed(update, spent)
+    transition = one_transition(r)
+    warm = max(2, iters // 5)
+    for _ in range(warm + iters):
+        start = time.perf_counter()
+        r.buffer.add(*transition)
+        r.learn()
+        totals.append(time.perf_counter() - start)
+    r.learner.update = update
+    totals, spent = np.array(totals[warm:]), np.array(spent[warm:])
+    return float(np.median(totals - spent)), float(np.median(spent))
+
+
+def memory_available():
+    """Bytes the OS says a new allocation can get (Linux), or None."""
+    try:
+        with open("/proc/meminfo") as f:
+            return 1024 * int(next(line for line in f if line.startswith("MemAvailable")).split()[1])
+    except (OSError, StopIteration):
+        return None
+
+
+def bench_overhead(sizes, agent_counts, iters, hidden):
+    """Replay-side cost per update of every strategy as a fraction of the MASAC update measured in
+    the same calls, per buffer size and agent count; also the literal Algorithm 1 (drift of every row
+    recomputed each update). Returns (markdown lines, {agents: {strategy: [(rows, ratio)]}}, update s)."""
+    lines = ["## Replay side per training update, against the MASAC update",
+             "",
+             f"Simple Spread rows, batch {BATCH}, {hidden}x{hidden} networks, 1 torch thread, refresh 256 rows "
+             f"per update (pc, pcper); median of {iters} updates. Replay side = one `add` + everything "
+             "`Run.learn` does besides `MASAC.update`. Literal = recomputing every row's drift once "
+             "(Algorithm 1 taken literally pays this every update).",
+             "",
+             "| agents | rows | memory (pcper) | MASAC update | " + " | ".join(STRATEGIES) + " | literal refresh |",
+             "|---:|---:|---:|---:|" + "---:|" * len(STRATEGIES) + "---:|"]
+    curves, update_s = {}, {}
+    for agents in agent_counts:
+        curves[agents] = {s: [] for s in STRATEGIES}
+        per_row = None
+        for rows in sizes:
+            free = memory_available()
+            if per_row is not None and free is not None and per_row * rows > 0.6 * free:
+                need = per_row * rows / 1e9
+                lines.append(f"| {agents} | {rows:.0e} | {need:.1f} GB needed | does not fit next to this "
+                             f"machine's {free / 1e9:.1f} GB available | " + " | " * len(STRATEGIES))
+                print(lines[-1], flush=True)
+                continue
+            cells, updates = [], []
+            for strategy in STRATEGIES:
+                r = make_run(strategy, agents, rows, hidden)
+                replay, update = time_learn(r, iters)
+                curves[agents][strategy].append((rows, replay / update))
+                cells.append(f"{replay * 1e3:.2f} ms ({100 * replay / update:.1f} %)")
+                updates.append(update)
+                if strategy == "pcper":
+                    memory, per_row = r.buffer.nbytes(), r.buffer.nbytes() / rows
+                    start = time.perf_counter()
+                    r.buffer.refresh_drift(r.learner.psi, rows=np.arange(rows))
+                    literal = time.perf_counter() - start
+                del r
+            update = float(np.median(updates))
+            update_s.setdefault(agents, update)
+            lines.append(f"| {agents} | {rows:.0e} | {memory / 1e9:.2f} GB | {update * 1e3:.1f} ms | "
+                         + " | ".join(cells) + f" | {literal:.3g} s ({literal / update:.0f}x) |")
+            print(lines[-1], flush=True)
+    return lines, curves, update_s
+
+
+def bench_refresh(rows, refresh_sizes, cap, hidden, update_s):
+    """Cost per update of the drift refresh and the staleness it leaves, per refresh size: a pcper run
+    whose policy is frozen (the MASAC update replaced by one actor pass for the batch's fresh snapshot),
+    run until the round robin has swept the buffer twice (or `cap` updates)."""
+    lines = ["## Drift refresh: cost and staleness",
+             "",
+             f"pcper, 3 agents, {rows:.0e} rows, refresh size per update from none to all. Staleness = "
+             "updates since each row's cached drift was computed, over every row (the window is built "
+             "from all of them), after the updates shown; sampled rows are refreshed for free by the "
+             f"learner's pass. Cost against a {update_s * 1e3:.1f} ms MASAC update measured above.",
+             "",
+             "| refresh rows | updates run | refresh cost per update | x MASAC update | staleness mean | staleness max |",
+             "|---:|---:|---:|---:|---:|---:|"]
+    rng = np.random.default_rng(0)
+    for size in refresh_sizes:
+        r = make_run("pcper", 3, rows, hidden, refresh_rows=size)
+        learner = r.learner
+
+        def frozen(batch, **_):
+            _, psi = learner.act(batch.obs, deterministic=True)
+            return dict(td_error=rng.exponential(1.0, len(batch.idx)), psi_new=psi,
+                        critic_loss=[0.0], actor_loss=[0.0], alpha=[1.0])
+        r.learner.update = frozen
+        spent = []
+        r.buffer.refresh_drift = timed(r.buffer.refresh_drift, spent)
+        n = 3 if size == "all" else cap if size == 0 else min(cap, 2 * math.ceil(rows / size) + 50)
+        for _ in range(n):
+            r.learn()
+        s = r.buffer.stats()
+        cost = float(np.median(spent))
+        lines.append(f"| {size} | {n} | {cost * 1e3:.3g} ms | {cost / update_s:.3g} | "
+                     f"{s['drift_staleness_mean']:.0f} | {s['drift_staleness_max']} |")
+        print(lines[-1], flush=True)
+        del r
+    return lines
+
+
+def bench_end_to_end(rows, steps, rounds, hidden):
+    """run.py's training loop (act, env step, add, update, refresh) in steps per second for every
+    strategy, each run's buffer holding `rows` rows; rounds alternate between strategies so that the
+    machine's drift in speed hits all alike."""
+    runs = {s: make_run(s, 3, rows, hidden) for s in STRATEGIES}
+    seconds = {s: 0.0 for s in STRATEGIES}
+    for _ in range(rounds):
+        for strategy, r in runs.items():
+            r.args.stop_at = r.step + steps
+            start = time.perf_counter()
+            r.train()
+            seconds[strategy] += time.perf_counter() - start
+    rate = {s: rounds * steps / t for s, t in seconds.items()}
+    lines = ["## End to end: run.py's training loop",
+             "",
+             f"Simple Spread, 3 agents, paper settings, buffers of {rows:.0e} rows, {rounds} alternating "
+             f"rounds of {steps} steps per strategy, one update per step:",
+             "",
+             "| | " + " | ".join(STRATEGIES) + " |",
+             "|---|" + "---:|" * len(STRATEGIES),
+             "| steps/s | " + " | ".join(f"{rate[s]:.1f}" for s in STRATEGIES) + " |",
+             "| x uniform | " + " | ".join(f"{rate[s] / rate['uniform']:.3f}" for s in STRATEGIES) + " |"]
+    print("\n".join(lines[-4:]), flush=True)
+    return lines
+
+
+def plot_overhead(curves, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(curves), figsize=(5.5 * len(curves), 4), sharey=True, squeeze=False)
+    for ax, (agents, by_strategy) in zip(axes[0], curves.items()):
+        for strategy, points in by_strategy.items():
+            if points:
+                x, y = zip(*points)
+                ax.plot(x, 100 * np.array(y), marker="o", label=strategy)
+        ax.axhline(10, color="grey", linestyle="--", linewidth=1, label="10 % target")
+        ax.set(xscale="log", xlabel="buffer rows", title=f"Simple Spread, {agents} agents")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("replay side / MASAC update (%)")
+    axes[0][-1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def bench_cost(quick, out):
+    """Section IV.C of the paper, measured; writes out/cost.md and out/cost.png when out is given."""
+    hidden = 64 if quick else 256
+    torch.set_num_threads(1)
+    overhead, curves, update_s = bench_overhead([10_000] if quick else [10_000, 100_000, 1_000_000, 5_000_000],
+                                                [3] if quick else [3, 6], 20 if quick else 200, hidden)
+    refresh = bench_refresh(10_000 if quick else 100_000, [0, 256, "all"] if quick else
+                            [0, 64, 128, 256, 1024, 4096, "all"], 200 if quick else 4000, hidden, update_s[3])
+    end_to_end = bench_end_to_end(10_000 if quick else 1_000_000, 20 if quick else 150, 2 if quick else 3, hidden)
+    if out:
+        os.makedirs(out, exist_ok=True)
+        with open(os.path.join(out, "cost.md"), "w") as f:
+            f.write("# What PC-PER costs (`python bench.py`)\n\nOne run on this project's 2-core machine; "
+                    "compare figures only within it.\n\n")
+            f.write("\n".join(overhead + [""] + refresh + [""] + end_to_end) + "\n")
+        plot_overhead(curves, os.path.join(out, "cost.png"))
+        print(f"wrote {out}/cost.md and {out}/cost.png")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="small sizes and few iterations (smoke run)")
     parser.add_argument("--iters", type=int, default=3000, help="timed iterations per replay case")
+    parser.add_argument("--out", default=None, help="where cost.md and cost.png go (default: results; "
+                        "none with --quick)")
+    parser.add_argument("--only", choices=["replay", "masac", "cost"], default=None, help="run one section")
     args = parser.parse_args()
-    bench_replay(*(([10_000], 200) if args.quick else ([100_000, 1_000_000], args.iters)))
-    bench_masac(*((5, 64) if args.quick else (100, 256)))
+    out = args.out or (None if args.quick else "results")
+    if args.only in (None, "replay"):
+        bench_replay(*(([10_000], 200) if args.quick else ([100_000, 1_000_000], args.iters)))
+    if args.only in (None, "masac"):
+        bench_masac(*((5, 64) if args.quick else (100, 256)))
+    if args.only in (None, "cost"):
+        bench_cost(args.quick, out)
 
 
 if __name__ == "__main__":

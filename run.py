@@ -297,7 +297,8 @@ class Run:
         buf.update(batch.idx, td_error=out["td_error"], psi_new=None if mask is not None else out["psi_new"])
         if refer:
             buf.set_far(batch.idx, out["far"])
-        buf.refresh_drift(learner.psi)
+        if buf.windowed:  # only pc and pcper read the cached drift of rows they did not just replay
+            buf.refresh_drift(learner.psi)
         self.losses.append((np.mean(out["critic_loss"]), np.mean(out["actor_loss"]), out["alpha"]))
         if self.args.replay == "is":
             self.diagnostics.append([np.mean(out[k]) for k in ("is_weight_mean", "is_weight_max", "is_ess")])

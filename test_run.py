@@ -116,6 +116,16 @@ def test_strict_window_logs_dropped_fraction(tmp_path):
     assert 0 <= dropped <= 1
 
 
+@pytest.mark.parametrize("replay, refreshes", [("uniform", False), ("per", False), ("is", False),
+                                               ("refer", False), ("pc", True), ("pcper", True)])
+def test_drift_is_refreshed_only_where_the_window_reads_it(tmp_path, monkeypatch, replay, refreshes):
+    calls = []
+    original = run.ReplayBuffer.refresh_drift
+    monkeypatch.setattr(run.ReplayBuffer, "refresh_drift", lambda self, *a, **k: calls.append(1) or original(self, *a, **k))
+    train(tmp_path, "--steps", "60", "--replay", replay)
+    assert len(calls) == (60 - 40 if refreshes else 0)  # one per update after --learning-starts 40
+
+
 @pytest.mark.parametrize("flags, message", [
     (["--env", "pong"], "argument --env: invalid choice: 'pong'"),
     (["--replay", "prioritized"], "argument --replay: invalid choice: 'prioritized'"),
