@@ -410,7 +410,7 @@ class ReplayBuffer:
         if n > self.capacity:
             raise ValueError(f"cannot add {n} rows to a buffer of capacity {self.capacity}")
         term = np.asarray(terminated)
-        if term.size != n or term.ndim > 1 or not np.isin(term, (0, 1)).all():
+        if term.size != n or term.ndim > 1 or not ((term == 0) | (term == 1)).all():
             raise ValueError(f"terminated must be {n} booleans (0/1); got {term!r:.80}")
         row = np.empty((n, self.record.shape[1]), np.float32)
         f = self._field
@@ -492,13 +492,16 @@ class ReplayBuffer:
             drift = drift.astype(np.float32)
             self.drift[idx] = drift  # a row drawn twice gets the same drift: same snapshot, same policy
             self.drift_at[idx] = self.n_updates
+        new_priority, new_bucket = td_error is not None and self.prioritized, psi_new is not None and self.windowed
+        if not (new_priority or new_bucket):  # nothing the sampler reads has changed
+            return drift
         rows, where = _last_of_each(idx)  # a row drawn twice keeps its last TD error
-        if td_error is not None and self.prioritized:
+        if new_priority:
             priority = td_priority(td[where], self.alpha, self.eps)
             self.max_priority = max(self.max_priority, float(priority.max()))
         else:
             priority = self.priority[rows]
-        if psi_new is not None and self.windowed:
+        if new_bucket:
             bucket = np.searchsorted(self.ladder, self.drift[rows]).astype(np.int8)
         else:
             bucket = self.bucket[rows]
