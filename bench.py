@@ -1,12 +1,17 @@
-"""Cost of PC-PER's replay side and of the MASAC update, each against a baseline measured in the same run.
+"""What PC-PER and the other strategies cost, each figure against a baseline measured in the same run.
 
-    python bench.py            # buffers of 1e5 and 1e6 Simple Spread-shaped rows, then MASAC updates
-    python bench.py --quick    # small sizes, few iterations: a smoke run
+    python bench.py            # everything below at full size (about 15 minutes); writes results/cost.md, cost.png
+    python bench.py --quick    # small sizes, few iterations, nothing written: a smoke run (seconds)
+    python bench.py --only cost --out /tmp/cost
 
-One `pcper` (or `per`) iteration is what a learner pays per update: the controller step,
-sample(128), and update(idx, td_error, psi_new) (update_priorities and update_drift in one call) on
-the 128 sampled rows. `uniform` is sample(128) alone.
-"""
+Three parts:
+- replay: one buffer iteration (update_radius, sample(128), update(idx, td_error, psi_new)) for
+  `pcper` and `per` against uniform sample(128), at 1e5 and 1e6 Simple Spread-shaped rows;
+- masac: the stacked MASAC update against one module per network (PerAgentMASAC, below);
+- cost (the paper's Section IV.C): per training update, each strategy's replay side (everything
+  run.py's Run.learn does besides the MASAC update, plus the step's add) as a fraction of that update,
+  by buffer size and agent count; the drift refresh's cost and the staleness it leaves; and run.py's
+  training loop in steps per second per strategy."""
 
 import argparse
 import copy
@@ -277,13 +282,14 @@ def bench_masac(iters, hidden):
 
 # --- Section IV.C: what each strategy costs a training run ----------------------------------
 
-def make_run(strategy, agents, rows, hidden, refresh_rows=256):
+def make_run(strategy, agents, rows, hidden, refresh_rows=None):
     """A run.Run on Simple Spread with `agents` agents and the paper's settings, learning from step 1,
     its buffer filled to `rows` rows. It never evaluates, logs or checkpoints."""
     never = str(10 ** 12)
     parser = run.build_parser()
+    refresh = [] if refresh_rows is None else ["--refresh-rows", str(refresh_rows)]  # None: run.py's default
     args = parser.parse_args(["--env", "spread", "--env-option", f"N={agents}", "--replay", strategy,
-                              "--buffer-size", str(rows), "--hidden", str(hidden), "--refresh-rows", str(refresh_rows),
+                              "--buffer-size", str(rows), "--hidden", str(hidden), *refresh,
                               "--learning-starts", "0", "--steps", never, "--eval-every", never,
                               "--log-every", never, "--checkpoint-every", never, "--no-progress"])
     args.replay = args.replay[0]
@@ -346,13 +352,16 @@ def bench_overhead(sizes, agent_counts, iters, hidden):
     recomputed each update). Returns (markdown lines, {agents: {strategy: [(rows, ratio)]}}, update s)."""
     lines = ["## Replay side per training update, against the MASAC update",
              "",
-             f"Simple Spread rows, batch {BATCH}, {hidden}x{hidden} networks, 1 torch thread, refresh 256 rows "
-             f"per update (pc, pcper); median of {iters} updates. Replay side = one `add` + everything "
+             f"Simple Spread rows, batch {BATCH}, {hidden}x{hidden} networks, 1 torch thread, run.py's default "
+             f"drift refresh ({run.build_parser().get_default('refresh_rows')} rows per update, pc and pcper "
+             f"only); median of {iters} updates; each cell's percentage is against the MASAC updates of the "
+             "same calls. Replay side = one `add` + everything "
              "`Run.learn` does besides `MASAC.update`. Literal = recomputing every row's drift once "
              "(Algorithm 1 taken literally pays this every update).",
              "",
              "| agents | rows | memory (pcper) | MASAC update | " + " | ".join(STRATEGIES) + " | literal refresh |",
              "|---:|---:|---:|---:|" + "---:|" * len(STRATEGIES) + "---:|"]
+    print("\n" + "\n".join(lines), flush=True)
     curves, update_s = {}, {}
     for agents in agent_counts:
         curves[agents] = {s: [] for s in STRATEGIES}
@@ -375,7 +384,7 @@ def bench_overhead(sizes, agent_counts, iters, hidden):
                 if strategy == "pcper":
                     memory, per_row = r.buffer.nbytes(), r.buffer.nbytes() / rows
                     start = time.perf_counter()
-                    r.buffer.refresh_drift(r.learner.psi, rows=np.arange(rows))
+                    r.buffer.refresh_drift(r.learner.snapshots, rows=np.arange(rows), joint=True)
                     literal = time.perf_counter() - start
                 del r
             update = float(np.median(updates))
@@ -386,22 +395,31 @@ def bench_overhead(sizes, agent_counts, iters, hidden):
     return lines, curves, update_s
 
 
-def bench_refresh(rows, refresh_sizes, cap, hidden, update_s):
-    """Cost per update of the drift refresh and the staleness it leaves, per refresh size: a pcper run
-    whose policy is frozen (the MASAC update replaced by one actor pass for the batch's fresh snapshot),
-    run until the round robin has swept the buffer twice (or `cap` updates)."""
+def bench_refresh(rows, refresh_sizes, cap, iters, hidden, update_s):
+    """Cost per update of the drift refresh and the staleness it leaves, per refresh size, on a pcper
+    run of `rows` rows. The cost is timed inside real training updates (caches as cold as training
+    leaves them); then, for the staleness, the policy is frozen (the MASAC update replaced by one
+    actor pass for the batch's fresh snapshot) and the run goes on until the round robin has swept the
+    buffer twice (or `cap` updates)."""
     lines = ["## Drift refresh: cost and staleness",
              "",
-             f"pcper, 3 agents, {rows:.0e} rows, refresh size per update from none to all. Staleness = "
-             "updates since each row's cached drift was computed, over every row (the window is built "
-             "from all of them), after the updates shown; sampled rows are refreshed for free by the "
-             f"learner's pass. Cost against a {update_s * 1e3:.1f} ms MASAC update measured above.",
+             f"pcper, 3 agents, {rows:.0e} rows, refresh size per update from none to all (\"all\" is "
+             "Algorithm 1 taken literally). Cost: median inside training updates, against the "
+             f"{update_s * 1e3:.1f} ms MASAC update measured above. Staleness: updates since each row's "
+             "cached drift was computed, over every row (the window is built from all of them), after the "
+             "updates shown; sampled rows are refreshed for free by the learner's pass.",
              "",
-             "| refresh rows | updates run | refresh cost per update | x MASAC update | staleness mean | staleness max |",
+             "| refresh rows | updates run | refresh cost per update | / MASAC update | staleness mean | staleness max |",
              "|---:|---:|---:|---:|---:|---:|"]
+    print("\n" + "\n".join(lines), flush=True)
     rng = np.random.default_rng(0)
     for size in refresh_sizes:
         r = make_run("pcper", 3, rows, hidden, refresh_rows=size)
+        spent = []
+        r.buffer.refresh_drift = timed(r.buffer.refresh_drift, spent)
+        timed_updates = 2 if size == "all" else iters
+        time_learn(r, timed_updates)
+        cost = float(np.median(spent[-timed_updates:]))
         learner = r.learner
 
         def frozen(batch, **_):
@@ -409,14 +427,11 @@ def bench_refresh(rows, refresh_sizes, cap, hidden, update_s):
             return dict(td_error=rng.exponential(1.0, len(batch.idx)), psi_new=psi,
                         critic_loss=[0.0], actor_loss=[0.0], alpha=[1.0])
         r.learner.update = frozen
-        spent = []
-        r.buffer.refresh_drift = timed(r.buffer.refresh_drift, spent)
-        n = 3 if size == "all" else cap if size == 0 else min(cap, 2 * math.ceil(rows / size) + 50)
+        n = 0 if size == "all" else cap if size == 0 else min(cap, 2 * math.ceil(rows / size) + 50)
         for _ in range(n):
             r.learn()
         s = r.buffer.stats()
-        cost = float(np.median(spent))
-        lines.append(f"| {size} | {n} | {cost * 1e3:.3g} ms | {cost / update_s:.3g} | "
+        lines.append(f"| {size} | {r.buffer.n_updates} | {cost * 1e3:.3g} ms | {cost / update_s:.3g} | "
                      f"{s['drift_staleness_mean']:.0f} | {s['drift_staleness_max']} |")
         print(lines[-1], flush=True)
         del r
@@ -445,7 +460,7 @@ def bench_end_to_end(rows, steps, rounds, hidden):
              "|---|" + "---:|" * len(STRATEGIES),
              "| steps/s | " + " | ".join(f"{rate[s]:.1f}" for s in STRATEGIES) + " |",
              "| x uniform | " + " | ".join(f"{rate[s] / rate['uniform']:.3f}" for s in STRATEGIES) + " |"]
-    print("\n".join(lines[-4:]), flush=True)
+    print("\n" + "\n".join(lines), flush=True)
     return lines
 
 
@@ -475,8 +490,9 @@ def bench_cost(quick, out):
     torch.set_num_threads(1)
     overhead, curves, update_s = bench_overhead([10_000] if quick else [10_000, 100_000, 1_000_000, 5_000_000],
                                                 [3] if quick else [3, 6], 20 if quick else 200, hidden)
-    refresh = bench_refresh(10_000 if quick else 100_000, [0, 256, "all"] if quick else
-                            [0, 64, 128, 256, 1024, 4096, "all"], 200 if quick else 4000, hidden, update_s[3])
+    refresh = bench_refresh(10_000 if quick else 100_000, [0, 64, "all"] if quick else
+                            [0, 16, 64, 128, 256, 1024, 4096, "all"], 200 if quick else 4000, 10 if quick else 60,
+                            hidden, update_s[3])
     end_to_end = bench_end_to_end(10_000 if quick else 1_000_000, 20 if quick else 150, 2 if quick else 3, hidden)
     if out:
         os.makedirs(out, exist_ok=True)

@@ -197,6 +197,13 @@ class MASAC(nn.Module):
         return actions, psi
 
     @torch.no_grad()
+    def snapshots(self, obs):
+        """The current snapshot of every agent on per-agent obs (m, o_i), in one stacked pass:
+        per-agent dicts of mean and log_std (m, a_i). For the buffer's drift refresh."""
+        mean, log_std = self.policy(self._stack(list(obs), max(self.obs_dims)))
+        return [dict(mean=m, log_std=s) for m, s in zip(self._unstack(mean), self._unstack(log_std))]
+
+    @torch.no_grad()
     def psi(self, agent, obs):
         """The current snapshot of one agent's policy on obs (m, o_agent): dict(mean, log_std)."""
         x = torch.zeros(1, len(obs), max(self.obs_dims), device=self.device)

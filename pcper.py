@@ -225,7 +225,7 @@ class ReplayBuffer:
 
     def __init__(self, obs_dims, act_dims, state_dim, capacity, kind="gaussian", strategy="pcper",
                  zeta_target=0.04, kappa=3.0, alpha=0.6, eps=1e-6, beta0=None, beta_steps=1_000_000,
-                 min_window=None, clamp_zeta=True, refresh_rows=256, median_rows=4096, seed=None):
+                 min_window=None, clamp_zeta=True, refresh_rows=64, median_rows=4096, seed=None):
         if strategy not in STRATEGIES:
             raise ValueError(f"strategy must be one of {list(STRATEGIES)}; got {strategy!r}")
         if kind not in POLICY_KINDS:
@@ -551,9 +551,12 @@ class ReplayBuffer:
         True where the row is zeta_eff-consistent now (zeta_eff of the last sample call)."""
         return consistency_window(self.update_drift(idx, psi_new), self.zeta_eff)
 
-    def refresh_drift(self, psi_fn, rows=None):
-        """Recompute cached drift from a policy callable psi_fn(agent, obs (m, obs_dim)) -> psi dict.
+    def refresh_drift(self, psi_fn, rows=None, joint=False):
+        """Recompute cached drift from the current policy.
 
+        psi_fn(agent, obs (m, obs_dim)) -> psi dict, called once per agent; or, with joint=True,
+        psi_fn(per-agent list of obs) -> per-agent list of psi dicts, called once for all agents
+        (a learner whose actors are stacked makes one pass instead of N).
         rows: which rows (default: the next round-robin chunk of `refresh_rows`, or all of them).
         """
         if rows is None:
@@ -568,7 +571,7 @@ class ReplayBuffer:
         for start in range(0, len(rows), 65536):  # chunks bound the policy's memory on huge buffers
             chunk = rows[start:start + 65536]
             obs = [self.record[chunk, sl] for sl in self._agent_slices["obs"]]
-            self.update_drift(chunk, [psi_fn(i, o) for i, o in enumerate(obs)])
+            self.update_drift(chunk, psi_fn(obs) if joint else [psi_fn(i, o) for i, o in enumerate(obs)])
 
     # --- the controller -------------------------------------------------------------------------
 

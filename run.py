@@ -106,7 +106,7 @@ def build_parser():
     a("--per-beta0", type=float, default=None, help="PER importance weights from beta0 annealed to 1 (off by default)")
     a("--min-window", type=non_negative_int, default=None, help="smallest window (default: the batch size; 0 = off)")
     a("--no-clamp", dest="clamp_zeta", action="store_false", help="let zeta leave the drift range (the paper's bare rule)")
-    a("--refresh-rows", type=refresh_rows, default=256, help="rows whose drift is recomputed per update, or 'all'")
+    a("--refresh-rows", type=refresh_rows, default=64, help="rows whose drift is recomputed per update, or 'all'")
     a("--median-rows", type=positive(int), default=4096, help="rows the controller's median is taken over")
     a("--is-clip", type=positive(float), default=None, help="IS: truncate the weights at this value (default: no truncation)")
     a("--is-no-normalize", dest="is_normalize", action="store_false", help="IS: do not self-normalise the weights over the batch")
@@ -298,7 +298,7 @@ class Run:
         if refer:
             buf.set_far(batch.idx, out["far"])
         if buf.windowed:  # only pc and pcper read the cached drift of rows they did not just replay
-            buf.refresh_drift(learner.psi)
+            buf.refresh_drift(learner.snapshots, joint=True)  # every agent in one stacked pass
         self.losses.append((np.mean(out["critic_loss"]), np.mean(out["actor_loss"]), out["alpha"]))
         if self.args.replay == "is":
             self.diagnostics.append([np.mean(out[k]) for k in ("is_weight_mean", "is_weight_max", "is_ess")])
@@ -616,6 +616,13 @@ def find_run(args):
     return None
 
 
+def write_json(path, data):
+    """Write data to path atomically: a crash leaves the old file or the new one, never half of one."""
+    with open(f"{path}.tmp", "w") as f:
+        json.dump(data, f, indent=1)
+    os.replace(f"{path}.tmp", path)
+
+
 def same_experiment(a, b):
     """Two configs describe the same experiment: the budget may grow, and the folder may have moved."""
     differ_freely = ("steps", "runs_dir")
@@ -712,13 +719,14 @@ def main(argv=None):
         args = argparse.Namespace(**{**saved, "steps": args.steps or saved["steps"], "stop_at": args.stop_at,
                                      "progress": args.progress, "resume": run_dir, "seeds": None, "workers": 1,
                                      "ray": None})
+        if args.steps != saved["steps"]:  # a longer (or shorter) budget: config.json says what the run is now
+            write_json(os.path.join(run_dir, "config.json"), {**saved, "steps": args.steps})
     else:
         check_args(parser, args)
         stamp = time.strftime("%Y%m%d-%H%M%S")
         run_dir = os.path.join(args.runs_dir, f"{args.env}__{args.replay}__{args.seed}__{stamp}")
         os.makedirs(run_dir, exist_ok=False)
-        with open(os.path.join(run_dir, "config.json"), "w") as f:
-            json.dump(single_run_config(args), f, indent=1)
+        write_json(os.path.join(run_dir, "config.json"), single_run_config(args))
 
     run = Run(args, run_dir)
     if args.resume:

@@ -126,6 +126,11 @@ def test_psi_and_act_agree():
         np.testing.assert_allclose(direct["log_std"], psi[i]["log_std"], rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(actions[i], np.tanh(psi[i]["mean"]), rtol=1e-5, atol=1e-6)
         assert actions[i].shape == (5, PUSHER[1][i])
+    for i, snapshot in enumerate(learner.snapshots(obs)):  # one stacked pass, padding cut off
+        direct = learner.psi(i, obs[i])
+        assert snapshot.keys() == direct.keys() and snapshot["mean"].shape == (5, PUSHER[1][i])
+        np.testing.assert_allclose(snapshot["mean"], direct["mean"], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(snapshot["log_std"], direct["log_std"], rtol=1e-5, atol=1e-6)
     single, _ = learner.act([o[0] for o in obs])
     assert [a.shape for a in single] == [(3,), (1,), (3,)]
     assert all((np.abs(a) <= 1).all() for a in single)

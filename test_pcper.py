@@ -354,6 +354,23 @@ def test_refresh_drift_round_robin_and_all():
     assert (buf.drift == 0.5).all() and buf.stats()["drift_staleness_max"] == 0
 
 
+def test_refresh_drift_joint_call_equals_per_agent_calls():
+    bufs = [ReplayBuffer([3, 2], [2, 1], 5, 50, strategy="pcper", refresh_rows=7, seed=0) for _ in range(2)]
+    for buf in bufs:
+        buf.add(**transitions(30, (3, 2), (2, 1), 5))
+    shift = {0: 0.3, 1: -0.2}
+    per_agent = lambda agent, obs: dict(mean=obs[:, :bufs[0].act_dims[agent]] + shift[agent],
+                                        log_std=np.full((len(obs), bufs[0].act_dims[agent]), -0.5))
+    calls = []
+    joint = lambda obs: calls.append(len(obs)) or [per_agent(i, o) for i, o in enumerate(obs)]
+    for _ in range(3):
+        bufs[0].refresh_drift(per_agent)
+        bufs[1].refresh_drift(joint, joint=True)
+    assert calls == [2, 2, 2]  # one call per refresh, with both agents' observations
+    np.testing.assert_array_equal(bufs[0].drift, bufs[1].drift)
+    assert (bufs[0].drift[:21] > 0).all() and (bufs[0].drift[21:30] == 0).all()
+
+
 def test_toy_policy_drift_window_holds_closest_rows():
     """A policy whose mean moves steadily: the window keeps the rows collected most recently."""
     buf = ReplayBuffer([2], [1], 2, capacity=500, kind="gaussian", strategy="pcper", zeta_target=0.04,

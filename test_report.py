@@ -56,6 +56,14 @@ def test_grid_resumes_runs_whose_folder_was_moved(tmp_path):
     assert rows(str(moved))[-1]["step"] == "100"
 
 
+def test_a_resumed_run_with_a_longer_budget_records_it(tmp_path):
+    run_dir = run.main([*TINY, "--runs-dir", str(tmp_path), "--steps", "60"])
+    run.main(["--resume", run_dir, "--steps", "100", "--no-progress"])
+    with open(os.path.join(run_dir, "config.json")) as f:
+        assert json.load(f)["steps"] == 100
+    assert run.load_runs(str(tmp_path))[0]["steps"] == 100  # what the report's budget column reads
+
+
 def test_grid_with_workers_runs_processes(tmp_path):
     proc = subprocess.run([sys.executable, os.path.join(HERE, "run.py"), *TINY, "--runs-dir", str(tmp_path),
                            "--steps", "60", "--replay", "uniform", "--seeds", "2", "--workers", "2"],
