@@ -282,12 +282,13 @@ def bench_masac(iters, hidden):
 
 # --- Section IV.C: what each strategy costs a training run ----------------------------------
 
-def make_run(strategy, agents, rows, hidden, refresh_rows=None):
+def make_run(strategy, agents, rows, hidden, refresh_rows=None, refresh_every=None):
     """A run.Run on Simple Spread with `agents` agents and the paper's settings, learning from step 1,
     its buffer filled to `rows` rows. It never evaluates, logs or checkpoints."""
     never = str(10 ** 12)
     parser = run.build_parser()
     refresh = [] if refresh_rows is None else ["--refresh-rows", str(refresh_rows)]  # None: run.py's default
+    refresh += [] if refresh_every is None else ["--refresh-every", str(refresh_every)]
     args = parser.parse_args(["--env", "spread", "--env-option", f"N={agents}", "--replay", strategy,
                               "--buffer-size", str(rows), "--hidden", str(hidden), *refresh,
                               "--learning-starts", "0", "--steps", never, "--eval-every", never,
@@ -319,9 +320,10 @@ def one_transition(r):
 
 
 def time_learn(r, iters):
-    """Median seconds per training update of the replay side (one add, then everything Run.learn
-    does besides the MASAC update: controller, sample, priority and drift updates, ReF-ER's flags,
-    the drift refresh) and of the MASAC update, both taken from the same calls."""
+    """Seconds per training update of the replay side (one add, then everything Run.learn does
+    besides the MASAC update: controller, sample, priority and drift updates, ReF-ER's flags, the
+    drift refresh), as a mean: the refresh runs only every refresh_every updates, and the mean is what
+    it costs per update; and of the MASAC update, as a median. Both come from the same calls."""
     spent, totals = [], []
     update = r.learner.update
     r.learner.update = timed(update, spent)
@@ -334,7 +336,7 @@ def time_learn(r, iters):
         totals.append(time.perf_counter() - start)
     r.learner.update = update
     totals, spent = np.array(totals[warm:]), np.array(spent[warm:])
-    return float(np.median(totals - spent)), float(np.median(spent))
+    return float(np.mean(totals - spent)), float(np.median(spent))
 
 
 def memory_available():
@@ -350,12 +352,14 @@ def bench_overhead(sizes, agent_counts, iters, hidden):
     """Replay-side cost per update of every strategy as a fraction of the MASAC update measured in
     the same calls, per buffer size and agent count; also the literal Algorithm 1 (drift of every row
     recomputed each update). Returns (markdown lines, {agents: {strategy: [(rows, ratio)]}}, update s)."""
+    rows_avg, every = (run.build_parser().get_default(k) for k in ("refresh_rows", "refresh_every"))
     lines = ["## Replay side per training update, against the MASAC update",
              "",
              f"Simple Spread rows, batch {BATCH}, {hidden}x{hidden} networks, 1 torch thread, run.py's default "
-             f"drift refresh ({run.build_parser().get_default('refresh_rows')} rows per update, pc and pcper "
-             f"only); median of {iters} updates; each cell's percentage is against the MASAC updates of the "
-             "same calls. Replay side = one `add` + everything "
+             f"drift refresh for pc and pcper ({rows_avg} rows per update on average: {rows_avg * every} rows "
+             f"every {every} updates); the replay side is the "
+             f"mean over {iters} updates, the MASAC update their median, and each cell's percentage is "
+             "against the MASAC updates of the same calls. Replay side = one `add` + everything "
              "`Run.learn` does besides `MASAC.update`. Literal = recomputing every row's drift once "
              "(Algorithm 1 taken literally pays this every update).",
              "",
@@ -395,31 +399,32 @@ def bench_overhead(sizes, agent_counts, iters, hidden):
     return lines, curves, update_s
 
 
-def bench_refresh(rows, refresh_sizes, cap, iters, hidden, update_s):
-    """Cost per update of the drift refresh and the staleness it leaves, per refresh size, on a pcper
-    run of `rows` rows. The cost is timed inside real training updates (caches as cold as training
-    leaves them); then, for the staleness, the policy is frozen (the MASAC update replaced by one
-    actor pass for the batch's fresh snapshot) and the run goes on until the round robin has swept the
-    buffer twice (or `cap` updates)."""
+def bench_refresh(rows, settings, cap, iters, hidden, update_s):
+    """Cost per update of the drift refresh and the staleness it leaves, per (refresh_rows,
+    refresh_every) setting, on a pcper run of `rows` rows. The cost is timed inside real training
+    updates (caches as cold as training leaves them) and averaged per update; then, for the staleness,
+    the policy is frozen (the MASAC update replaced by one actor pass for the batch's fresh snapshot)
+    and the run goes on until the round robin has swept the buffer twice (or `cap` updates)."""
     lines = ["## Drift refresh: cost and staleness",
              "",
-             f"pcper, 3 agents, {rows:.0e} rows, refresh size per update from none to all (\"all\" is "
-             "Algorithm 1 taken literally). Cost: median inside training updates, against the "
+             f"pcper, 3 agents, {rows:.0e} rows, from no refresh to all rows every update (Algorithm 1 "
+             "taken literally). Refresh rows are per update on average, done as refresh rows x every rows "
+             "on every every-th update. Cost: mean per update inside training updates, against the "
              f"{update_s * 1e3:.1f} ms MASAC update measured above. Staleness: updates since each row's "
              "cached drift was computed, over every row (the window is built from all of them), after the "
              "updates shown; sampled rows are refreshed for free by the learner's pass.",
              "",
-             "| refresh rows | updates run | refresh cost per update | / MASAC update | staleness mean | staleness max |",
-             "|---:|---:|---:|---:|---:|---:|"]
+             "| refresh rows | every | updates run | refresh cost per update | / MASAC update | staleness mean | staleness max |",
+             "|---:|---:|---:|---:|---:|---:|---:|"]
     print("\n" + "\n".join(lines), flush=True)
     rng = np.random.default_rng(0)
-    for size in refresh_sizes:
-        r = make_run("pcper", 3, rows, hidden, refresh_rows=size)
+    for size, every in settings:
+        r = make_run("pcper", 3, rows, hidden, refresh_rows=size, refresh_every=every)
         spent = []
         r.buffer.refresh_drift = timed(r.buffer.refresh_drift, spent)
         timed_updates = 2 if size == "all" else iters
         time_learn(r, timed_updates)
-        cost = float(np.median(spent[-timed_updates:]))
+        cost = float(np.mean(spent[-timed_updates:]))
         learner = r.learner
 
         def frozen(batch, **_):
@@ -431,7 +436,7 @@ def bench_refresh(rows, refresh_sizes, cap, iters, hidden, update_s):
         for _ in range(n):
             r.learn()
         s = r.buffer.stats()
-        lines.append(f"| {size} | {r.buffer.n_updates} | {cost * 1e3:.3g} ms | {cost / update_s:.3g} | "
+        lines.append(f"| {size} | {every} | {r.buffer.n_updates} | {cost * 1e3:.3g} ms | {cost / update_s:.3g} | "
                      f"{s['drift_staleness_mean']:.0f} | {s['drift_staleness_max']} |")
         print(lines[-1], flush=True)
         del r
@@ -489,10 +494,12 @@ def bench_cost(quick, out):
     hidden = 64 if quick else 256
     torch.set_num_threads(1)
     overhead, curves, update_s = bench_overhead([10_000] if quick else [10_000, 100_000, 1_000_000, 5_000_000],
-                                                [3] if quick else [3, 6], 20 if quick else 200, hidden)
-    refresh = bench_refresh(10_000 if quick else 100_000, [0, 64, "all"] if quick else
-                            [0, 16, 64, 128, 256, 1024, 4096, "all"], 200 if quick else 4000, 10 if quick else 60,
-                            hidden, update_s[3])
+                                                [3] if quick else [3, 6], 32 if quick else 208, hidden)
+    default = tuple(run.build_parser().get_default(k) for k in ("refresh_rows", "refresh_every"))
+    settings = [(0, 1), default, ("all", 1)] if quick else \
+        [(0, 1), (16, 1), (32, 1), default, (64, 1), (64, 16), (256, 1), (1024, 1), ("all", 1)]
+    refresh = bench_refresh(10_000 if quick else 100_000, settings, 200 if quick else 4000,
+                            32 if quick else 64, hidden, update_s[3])
     end_to_end = bench_end_to_end(10_000 if quick else 1_000_000, 20 if quick else 150, 2 if quick else 3, hidden)
     if out:
         os.makedirs(out, exist_ok=True)

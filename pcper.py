@@ -210,8 +210,12 @@ class ReplayBuffer:
     zeta_0 = zeta_target. alpha, eps: priority exponent and offset. beta0: PER importance weights
     (None = off, the paper's setting), annealed linearly to 1 over beta_steps samples.
     min_window: the smallest window (None = each sample call's batch size, 0 = off).
-    clamp_zeta: keep zeta where it changes the window. refresh_rows: rows whose drift
-    `refresh_drift` recomputes per call (int or "all"). median_rows: the random subset the
+    clamp_zeta: keep zeta where it changes the window. refresh_rows, refresh_every: `refresh_drift`
+    recomputes the drift of refresh_rows * refresh_every round-robin rows on every refresh_every-th
+    call (refresh_rows per call on average; "all": every row). One larger pass every few updates
+    costs far less than many small ones (fixed costs per pass; caches cold after a learner update)
+    and bounds staleness the same way, give or take refresh_every updates; refresh_every=1 with
+    refresh_rows="all" is Algorithm 1 taken literally. median_rows: the random subset the
     controller takes the median over. seed: int, None or np.random.Generator.
 
     Per learner update: sample; update (the batch's TD error and fresh snapshot: update_priorities
@@ -225,7 +229,8 @@ class ReplayBuffer:
 
     def __init__(self, obs_dims, act_dims, state_dim, capacity, kind="gaussian", strategy="pcper",
                  zeta_target=0.04, kappa=3.0, alpha=0.6, eps=1e-6, beta0=None, beta_steps=1_000_000,
-                 min_window=None, clamp_zeta=True, refresh_rows=64, median_rows=4096, seed=None):
+                 min_window=None, clamp_zeta=True, refresh_rows=32, refresh_every=32, median_rows=4096,
+                 seed=None):
         if strategy not in STRATEGIES:
             raise ValueError(f"strategy must be one of {list(STRATEGIES)}; got {strategy!r}")
         if kind not in POLICY_KINDS:
@@ -255,6 +260,7 @@ class ReplayBuffer:
         self.beta0, self.beta_steps = beta0, _check_int("beta_steps", beta_steps, 1)
         self.min_window = None if min_window is None else _check_int("min_window", min_window, 0)
         self.clamp_zeta, self.refresh_rows = bool(clamp_zeta), refresh_rows
+        self.refresh_every = _check_int("refresh_every", refresh_every, 1)
         self.median_rows = _check_int("median_rows", median_rows, 1)
         self.rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
         self.n_agents = len(self.obs_dims)
@@ -316,7 +322,7 @@ class ReplayBuffer:
         self.size = self.ptr = self.n_added = self.n_updates = 0
         self.max_priority = 1.0
         self.rung = 0  # zeta_t = zeta_0 kappa^rung
-        self._refresh_cursor = 0
+        self._refresh_cursor, self._refresh_calls = 0, 0
         self._last = dict(median_drift=float("nan"), rung_eff=0, clamped=False,
                           sample_age=float("nan"), sample_staleness=float("nan"))
 
@@ -557,15 +563,18 @@ class ReplayBuffer:
         psi_fn(agent, obs (m, obs_dim)) -> psi dict, called once per agent; or, with joint=True,
         psi_fn(per-agent list of obs) -> per-agent list of psi dicts, called once for all agents
         (a learner whose actors are stacked makes one pass instead of N).
-        rows: which rows (default: the next round-robin chunk of `refresh_rows`, or all of them).
+        rows: which rows, now (default: on every refresh_every-th call, the next round-robin chunk of
+        refresh_rows * refresh_every rows, or all of them; nothing on the other calls).
         """
         if rows is None:
-            if not self.size or self.refresh_rows == 0:
+            self._refresh_calls += 1
+            if not self.size or self.refresh_rows == 0 or self._refresh_calls % self.refresh_every:
                 return
-            if self.refresh_rows == "all" or self.refresh_rows >= self.size:
+            chunk = self.size if self.refresh_rows == "all" else self.refresh_rows * self.refresh_every
+            if chunk >= self.size:
                 rows = np.arange(self.size)
             else:
-                rows = (self._refresh_cursor + np.arange(self.refresh_rows)) % self.size
+                rows = (self._refresh_cursor + np.arange(chunk)) % self.size
                 self._refresh_cursor = int(rows[-1] + 1) % self.size
         rows = self._check_idx(rows)
         for start in range(0, len(rows), 65536):  # chunks bound the policy's memory on huge buffers
@@ -745,9 +754,11 @@ class ReplayBuffer:
                     capacity=self.capacity, kind=self.kind, strategy=self.strategy,
                     zeta_target=self.zeta_target, kappa=self.kappa, alpha=self.alpha, eps=self.eps,
                     beta0=self.beta0, beta_steps=self.beta_steps, min_window=self.min_window,
-                    clamp_zeta=self.clamp_zeta, refresh_rows=self.refresh_rows, median_rows=self.median_rows)
+                    clamp_zeta=self.clamp_zeta, refresh_rows=self.refresh_rows, refresh_every=self.refresh_every,
+                    median_rows=self.median_rows)
 
-    _SCALARS = ("size", "ptr", "n_added", "n_updates", "max_priority", "rung", "_refresh_cursor", "_window_level")
+    _SCALARS = ("size", "ptr", "n_added", "n_updates", "max_priority", "rung", "_refresh_cursor", "_refresh_calls",
+                "_window_level")
 
     def save(self, path):
         """Write the whole state to one .npz, atomically: a crash mid-write leaves the old file."""
@@ -775,7 +786,7 @@ class ReplayBuffer:
             meta = json.loads(str(f["meta"]))
             rng = np.random.Generator(getattr(np.random, meta["bit_generator"])())
             rng.bit_generator.state = meta["rng"]
-            buf = cls(**meta["config"], seed=rng)
+            buf = cls(**{"refresh_every": 1, **meta["config"]}, seed=rng)  # files from before refresh_every: 1
             n = meta["scalars"]["size"]
             for name in ("record", "drift", "added_at", "drift_at", "priority", "bucket"):
                 getattr(buf, name)[:n] = f[name]

@@ -106,7 +106,11 @@ def build_parser():
     a("--per-beta0", type=float, default=None, help="PER importance weights from beta0 annealed to 1 (off by default)")
     a("--min-window", type=non_negative_int, default=None, help="smallest window (default: the batch size; 0 = off)")
     a("--no-clamp", dest="clamp_zeta", action="store_false", help="let zeta leave the drift range (the paper's bare rule)")
-    a("--refresh-rows", type=refresh_rows, default=64, help="rows whose drift is recomputed per update, or 'all'")
+    a("--refresh-rows", type=refresh_rows, default=32,
+      help="pc, pcper: rows whose drift is recomputed per update on average, or 'all'")
+    a("--refresh-every", type=positive(int), default=32,
+      help="pc, pcper: recompute refresh-rows x refresh-every rows' drift every this many updates (1 with "
+           "--refresh-rows all is Algorithm 1 exactly)")
     a("--median-rows", type=positive(int), default=4096, help="rows the controller's median is taken over")
     a("--is-clip", type=positive(float), default=None, help="IS: truncate the weights at this value (default: no truncation)")
     a("--is-no-normalize", dest="is_normalize", action="store_false", help="IS: do not self-normalise the weights over the batch")
@@ -197,6 +201,7 @@ class Run:
                                    alpha=args.per_alpha, eps=args.per_eps, beta0=args.per_beta0,
                                    beta_steps=max(1, args.steps - args.learning_starts), min_window=args.min_window,
                                    clamp_zeta=args.clamp_zeta, refresh_rows=args.refresh_rows,
+                                   refresh_every=args.refresh_every,
                                    median_rows=args.median_rows, seed=args.seed)
         self.step, self.episode, self.episode_actions = 0, 0, []
         self.episode_return = np.zeros(e.n_agents)
@@ -608,12 +613,21 @@ def find_run(args):
     for name in sorted(os.listdir(args.runs_dir)):
         path = os.path.join(args.runs_dir, name, "config.json")
         if name.startswith(prefix) and os.path.isfile(path):
-            with open(path) as f:
-                saved = json.load(f)
+            saved = read_config(path)
             saved["env_option"] = [list(o) for o in saved["env_option"]]
             if same_experiment(saved, config):
                 return os.path.join(args.runs_dir, name)
     return None
+
+
+# settings added after runs were made, with the value those runs had
+LEGACY = {"refresh_every": 1}
+
+
+def read_config(path):
+    """A run's config.json, with settings it predates filled in as they were then."""
+    with open(path) as f:
+        return {**LEGACY, **json.load(f)}
 
 
 def write_json(path, data):
@@ -713,8 +727,7 @@ def main(argv=None):
         run_dir = args.resume
         if not all(os.path.isfile(os.path.join(run_dir, f)) for f in ("config.json", "checkpoint.pt")):
             parser.error(f"--resume {run_dir}: needs config.json and checkpoint.pt there")
-        with open(os.path.join(run_dir, "config.json")) as f:
-            saved = json.load(f)
+        saved = read_config(os.path.join(run_dir, "config.json"))
         saved["env_option"] = [tuple(o) for o in saved["env_option"]]
         args = argparse.Namespace(**{**saved, "steps": args.steps or saved["steps"], "stop_at": args.stop_at,
                                      "progress": args.progress, "resume": run_dir, "seeds": None, "workers": 1,

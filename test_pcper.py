@@ -342,7 +342,7 @@ def test_strict_window_flags_rows_that_drifted_out():
 
 
 def test_refresh_drift_round_robin_and_all():
-    buf = buffer_with(np.zeros(10), np.ones(10), refresh_rows=4)
+    buf = buffer_with(np.zeros(10), np.ones(10), refresh_rows=4, refresh_every=1)
     psi_fn = lambda agent, obs: dict(mu=np.full((len(obs), 1), 0.25, np.float32))
     buf.refresh_drift(psi_fn)
     assert (buf.drift[:4] == 0.25).all() and (buf.drift[4:] == 0).all()
@@ -354,8 +354,26 @@ def test_refresh_drift_round_robin_and_all():
     assert (buf.drift == 0.5).all() and buf.stats()["drift_staleness_max"] == 0
 
 
+def test_refresh_every_k_calls_refreshes_k_chunks_at_once_and_survives_save(tmp_path):
+    buf = buffer_with(np.zeros(10), np.ones(10), refresh_rows=2, refresh_every=3)
+    psi_fn = lambda value: lambda agent, obs: dict(mu=np.full((len(obs), 1), value, np.float32))
+    buf.refresh_drift(psi_fn(0.25))
+    buf.refresh_drift(psi_fn(0.25))
+    assert (buf.drift == 0).all()  # calls 1 and 2: nothing
+    buf.refresh_drift(psi_fn(0.25))  # call 3: 2 x 3 rows
+    assert (buf.drift[:6] == 0.25).all() and (buf.drift[6:] == 0).all()
+    buf.refresh_drift(psi_fn(0.5))  # call 4, then a checkpoint mid-cycle
+    buf.save(tmp_path / "b.npz")
+    buf = ReplayBuffer.load(tmp_path / "b.npz")
+    buf.refresh_drift(psi_fn(0.5))
+    assert (buf.drift[6:] == 0).all()
+    buf.refresh_drift(psi_fn(0.5))  # call 6: rows 6-9, then 0-1 (round robin)
+    np.testing.assert_array_equal(buf.drift, [0.5, 0.5] + [0.25] * 4 + [0.5] * 4)
+
+
 def test_refresh_drift_joint_call_equals_per_agent_calls():
-    bufs = [ReplayBuffer([3, 2], [2, 1], 5, 50, strategy="pcper", refresh_rows=7, seed=0) for _ in range(2)]
+    bufs = [ReplayBuffer([3, 2], [2, 1], 5, 50, strategy="pcper", refresh_rows=7, refresh_every=1, seed=0)
+            for _ in range(2)]
     for buf in bufs:
         buf.add(**transitions(30, (3, 2), (2, 1), 5))
     shift = {0: 0.3, 1: -0.2}
@@ -374,7 +392,7 @@ def test_refresh_drift_joint_call_equals_per_agent_calls():
 def test_toy_policy_drift_window_holds_closest_rows():
     """A policy whose mean moves steadily: the window keeps the rows collected most recently."""
     buf = ReplayBuffer([2], [1], 2, capacity=500, kind="gaussian", strategy="pcper", zeta_target=0.04,
-                       refresh_rows="all", seed=0)
+                       refresh_rows="all", refresh_every=1, seed=0)
     theta = lambda t: 0.0005 * t  # the policy mean at step t; log_std fixed at 0: KL = (dtheta)^2 / 2
     for t in range(500):
         one = transitions(1, (2,), (1,), 2, rng=np.random.default_rng(t))
@@ -474,6 +492,7 @@ def test_memory_stays_near_payload():
     (dict(capacity=0), "capacity"),
     (dict(beta0=1.5), "beta0"),
     (dict(refresh_rows="some"), "refresh_rows"),
+    (dict(refresh_every=0), "refresh_every"),
     (dict(min_window=-1), "min_window"),
 ])
 def test_bad_constructor_arguments(kwargs, match):

@@ -56,6 +56,19 @@ def test_grid_resumes_runs_whose_folder_was_moved(tmp_path):
     assert rows(str(moved))[-1]["step"] == "100"
 
 
+def test_runs_from_before_a_new_setting_are_found_and_resumed(tmp_path):
+    run_dir = run.main([*TINY, "--runs-dir", str(tmp_path), "--steps", "100", "--refresh-every", "1", "--stop-at", "60"])
+    path = os.path.join(run_dir, "config.json")
+    with open(path) as f:
+        config = json.load(f)
+    del config["refresh_every"]  # as written before the setting existed (it was 1 then)
+    with open(path, "w") as f:
+        json.dump(config, f)
+    run.main([*TINY, "--runs-dir", str(tmp_path), "--steps", "100", "--refresh-every", "1", "--seeds", "1"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([os.path.basename(run_dir), "report"])
+    assert rows(run_dir)[-1]["step"] == "100"
+
+
 def test_a_resumed_run_with_a_longer_budget_records_it(tmp_path):
     run_dir = run.main([*TINY, "--runs-dir", str(tmp_path), "--steps", "60"])
     run.main(["--resume", run_dir, "--steps", "100", "--no-progress"])
