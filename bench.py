@@ -374,8 +374,8 @@ def bench_overhead(sizes, agent_counts, iters, hidden):
             free = memory_available()
             if per_row is not None and free is not None and per_row * rows > 0.6 * free:
                 need = per_row * rows / 1e9
-                lines.append(f"| {agents} | {rows:.0e} | {need:.1f} GB needed | does not fit next to this "
-                             f"machine's {free / 1e9:.1f} GB available | " + " | " * len(STRATEGIES))
+                lines.append(f"| {agents} | {rows:.0e} | {need:.1f} GB needed | skipped: more than 60 % of "
+                             f"the {free / 1e9:.1f} GB available | " + " | " * len(STRATEGIES))
                 print(lines[-1], flush=True)
                 continue
             cells, updates = [], []

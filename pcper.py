@@ -29,8 +29,10 @@ Departures from the paper (SPEC.md section 4; each can be switched off):
     window. The paper's open-loop rule otherwise runs zeta off to 0 or infinity in a few dozen steps.
   * `min_window`: if fewer than `min_window` rows are inside the window, it is widened, rung by rung,
     until it holds at least that many of the lowest-drift rows. The radius used is `zeta_eff`.
-  * Drift is cached per row and refreshed for the sampled batch and a round-robin chunk per update
-    (`refresh_rows`; "all" recomputes the whole buffer, i.e. Algorithm 1 taken literally).
+  * Drift is cached per row and refreshed for the sampled batch and a round-robin chunk of
+    `refresh_rows` rows per update on average, done every `refresh_every` updates
+    (`refresh_rows="all", refresh_every=1` recomputes the whole buffer each update: Algorithm 1
+    taken literally).
 """
 
 import json
@@ -570,11 +572,11 @@ class ReplayBuffer:
             self._refresh_calls += 1
             if not self.size or self.refresh_rows == 0 or self._refresh_calls % self.refresh_every:
                 return
-            chunk = self.size if self.refresh_rows == "all" else self.refresh_rows * self.refresh_every
-            if chunk >= self.size:
+            m = self.size if self.refresh_rows == "all" else self.refresh_rows * self.refresh_every
+            if m >= self.size:
                 rows = np.arange(self.size)
             else:
-                rows = (self._refresh_cursor + np.arange(chunk)) % self.size
+                rows = (self._refresh_cursor + np.arange(m)) % self.size
                 self._refresh_cursor = int(rows[-1] + 1) % self.size
         rows = self._check_idx(rows)
         for start in range(0, len(rows), 65536):  # chunks bound the policy's memory on huge buffers
