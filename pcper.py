@@ -67,12 +67,21 @@ TOP = 1024  # the hierarchy stops once a level has at most this many nodes (one 
 # Algorithm 1 as pure functions
 # ---------------------------------------------------------------------------------------------
 
-def _kl_terms(m0, s0, m1, s1):
-    """Per-dimension KL(N(m0, e^2s0) || N(m1, e^2s1)) in float64, for log-stds s0, s1:
-    log(sigma1/sigma0) + (sigma0^2 + (m0 - m1)^2) / (2 sigma1^2) - 1/2."""
-    ds = np.subtract(s0, s1, dtype=np.float64)
-    dm = np.subtract(m0, m1, dtype=np.float64)
-    return 0.5 * (np.exp(2.0 * ds) + dm * dm * np.exp(np.multiply(-2.0, s1, dtype=np.float64))) - ds - 0.5
+def _twice_kl_terms(m0, s0, m1, s1):
+    """Twice the per-dimension KL(N(m0, e^2s0) || N(m1, e^2s1)) in float64, for log-stds s0, s1:
+    (sigma0/sigma1)^2 - 1 - 2 log(sigma0/sigma1) + ((m0 - m1)/sigma1)^2.
+
+    expm1 keeps the first three terms accurate where the stds nearly agree; in-place steps, because
+    on a batch the cost is the number of NumPy calls, not the arithmetic."""
+    d = np.subtract(s0, s1, dtype=np.float64)
+    d *= 2.0
+    terms = np.expm1(d)
+    terms -= d
+    z = np.subtract(m0, m1, dtype=np.float64)
+    z *= np.exp(np.negative(s1, dtype=np.float64))
+    z *= z
+    terms += z
+    return terms
 
 
 def gaussian_kl(mean_old, log_std_old, mean_new, log_std_new):
@@ -81,7 +90,7 @@ def gaussian_kl(mean_old, log_std_old, mean_new, log_std_new):
     Each input: (n, A). Returns (n,) float64. For tanh-Gaussian policies pass the pre-tanh
     Gaussian: tanh is a bijection, so this is the KL of the squashed policies too.
     """
-    kl = _kl_terms(mean_old, log_std_old, mean_new, log_std_new).sum(axis=-1)
+    kl = 0.5 * _twice_kl_terms(mean_old, log_std_old, mean_new, log_std_new).sum(axis=-1)
     return np.maximum(kl, 0.0)  # rounding can leave -1e-17 where the policies agree
 
 
@@ -176,31 +185,20 @@ def _check_finite(name, x):
         raise ValueError(f"{name} contains NaN or inf")
 
 
-def _last_of_each(idx):
-    """For rows drawn more than once, keep the last: the distinct rows (m,) and where in idx their
-    last draw is (m,), as a plain assignment with duplicates would."""
-    order = np.argsort(idx, kind="stable")
-    rows = idx[order]
-    last = np.append(rows[1:] != rows[:-1], True)
-    return rows[last], order[last]
-
-
-_UP_TO = np.triu(np.ones((FAN, FAN)))  # weights @ _UP_TO: each child's mass plus its elders'
+_BEFORE = np.triu(np.ones((FAN, FAN)), 1)  # weights @ _BEFORE: the mass of each child's elders
 
 
 def _choose(weights, u):
     """One descent step per draw: weights (B, FAN) of the children, u (B,) in [0, their sum).
 
-    Returns the child (B,) whose mass interval holds u, clipped to FAN - 1 when rounding puts u past
-    the end, u relative to that child (B,), and the child's weight (B,). A matmul gives the prefix
-    sums: several times faster than cumsum along a short axis.
+    Returns the child (B,) whose mass interval [before, before + weight) holds u, and u relative to
+    that child (B,). The child is the last one whose elders' mass is <= u: never past FAN - 1, and
+    never one of weight 0 unless rounding put u past the end of the mass (the caller redraws those).
+    A matmul gives the prefix sums: several times faster than cumsum along a short axis.
     """
-    up_to = weights @ _UP_TO
-    child = np.add.reduce(up_to <= u[:, None], axis=1, dtype=np.intp)
-    np.minimum(child, FAN - 1, out=child)
-    flat = np.arange(len(u)) * FAN + child
-    own = weights.ravel()[flat]
-    return child, u - (up_to.ravel()[flat] - own), own
+    before = weights @ _BEFORE
+    child = (before <= u[:, None]).sum(axis=1) - 1
+    return child, u - before[np.arange(len(u)), child]
 
 
 class ReplayBuffer:
@@ -281,6 +279,8 @@ class ReplayBuffer:
         self.record = np.zeros((self.capacity, start), np.float32)
         keys = POLICY_KINDS[kind][0]  # the snapshot fields are the record's last, side by side
         self._psi_columns = slice(self._field[keys[0]].start, self._field[keys[-1]].stop)
+        self._psi_in_columns = {k: slice(self._field[k].start - self._psi_columns.start,
+                                         self._field[k].stop - self._psi_columns.start) for k in keys}
         self._act_starts = np.cumsum([0] + self.act_dims[:-1])
         # per-agent column slices of each per-agent field, for handing out batch views
         self._agent_slices = {}
@@ -299,8 +299,12 @@ class ReplayBuffer:
         self.priority = np.zeros(n_blocks * FAN, np.float32)  # padded to whole blocks, zero mass
         self.bucket = np.full(n_blocks * FAN, self._empty, np.int8)
         self.drift = np.zeros(self.capacity, np.float32)
-        self.added_at = np.zeros(self.capacity, np.int64)  # insertion count, for replay age
-        self.drift_at = np.zeros(self.capacity, np.int64)  # update count when drift was computed
+        # per row: insertion count (for replay age) and update count when its drift was computed
+        # (staleness), side by side so a batch's logging figures cost one gather
+        self._stamps = np.zeros((self.capacity, 2), np.int64)
+        self.added_at, self.drift_at = self._stamps[:, 0], self._stamps[:, 1]
+        # scratch for de-duplicating a batch's rows: one slot per row, see _distinct
+        self._slot = np.zeros(self.capacity, np.int32)
         self._count = np.zeros(self._n_buckets + 1, np.int64)
         self._count[self._empty] = self.capacity
         # window mass per node: level 0 per block, level l per FAN^l blocks, padded to whole parents
@@ -367,8 +371,9 @@ class ReplayBuffer:
         _check_finite(name, a)
         return a.reshape(n, width)
 
-    def _agents(self, name, xs, dims, n):
-        """Check a per-agent list of (n, dims[i]) arrays; return them side by side, (n, sum dims)."""
+    def _agents(self, name, xs, dims, n, check=True, dtype=np.float32):
+        """Check a per-agent list of (n, dims[i]) arrays (and, with check, that they are finite);
+        return them side by side, (n, sum dims)."""
         if not isinstance(xs, (list, tuple)) or len(xs) != self.n_agents:
             got = f"{type(xs).__name__} of length {len(xs)}" if hasattr(xs, "__len__") else type(xs).__name__
             raise ValueError(f"{name} must be a list of {self.n_agents} per-agent arrays; got {got}")
@@ -376,11 +381,12 @@ class ReplayBuffer:
         for i, (x, d) in enumerate(zip(xs, dims)):
             if x.shape != (n, d) and not (n == 1 and x.shape == (d,)):
                 raise ValueError(f"{name}[{i}] must have shape ({n}, {d}); got {x.shape}")
-        side_by_side = np.concatenate([x.reshape(n, d) for x, d in zip(xs, dims)], axis=1, dtype=np.float32)
-        _check_finite(name, side_by_side)
+        side_by_side = np.concatenate([x.reshape(n, d) for x, d in zip(xs, dims)], axis=1, dtype=dtype)
+        if check:
+            _check_finite(name, side_by_side)
         return side_by_side
 
-    def _snapshot(self, name, psi, n, keys):
+    def _snapshot(self, name, psi, n, keys, check=True, dtype=np.float32):
         """Check a per-agent list of snapshot dicts; return {key: (n, sum act_dims)}."""
         if not isinstance(psi, (list, tuple)) or len(psi) != self.n_agents:
             raise ValueError(f"{name} must be a list of {self.n_agents} per-agent dicts")
@@ -389,7 +395,8 @@ class ReplayBuffer:
             if missing:
                 raise ValueError(f"{name}[{i}] must be a dict with keys {list(keys)} for kind "
                                  f"{self.kind!r}; missing {missing}")
-        return {k: self._agents(f"{name}[.][{k!r}]", [p[k] for p in psi], self.act_dims, n) for k in keys}
+        return {k: self._agents(f"{name}[.][{k!r}]", [p[k] for p in psi], self.act_dims, n, check, dtype)
+                for k in keys}
 
     def _check_idx(self, idx):
         idx = np.asarray(idx)
@@ -398,7 +405,7 @@ class ReplayBuffer:
         if idx.size and (idx.min() < 0 or idx.max() >= self.size):
             raise ValueError(f"idx must lie in [0, {self.size}) (the rows stored); "
                              f"got values in [{idx.min()}, {idx.max()}]")
-        return idx.astype(np.int64)
+        return idx.astype(np.int64, copy=False)
 
     # --- writing --------------------------------------------------------------------------------
 
@@ -461,16 +468,17 @@ class ReplayBuffer:
         priority = priority.astype(np.float32)  # the sums add exactly the values stored
         old_bucket, old_p = self.bucket[rows], self.priority[rows].astype(np.float64)
         new_p, blocks = priority.astype(np.float64), rows // FAN
-        both = np.concatenate([old_bucket, bucket])
-        np.add.at(self._bucket_mass, (np.concatenate([blocks, blocks]), both), np.concatenate([-old_p, new_p]))
-        if (old_bucket != bucket).any():
-            self._count -= np.bincount(old_bucket, minlength=len(self._count))
-            self._count += np.bincount(bucket, minlength=len(self._count))
+        # (block, bucket) as one flat index: NumPy's 1-d add.at is several times faster than 2-d
+        cell, flat = blocks * self._bucket_mass.shape[1], self._bucket_mass.reshape(-1)
+        np.add.at(flat, cell + old_bucket, -old_p)
+        np.add.at(flat, cell + bucket, new_p)
+        np.add.at(self._count, old_bucket, -1)
+        np.add.at(self._count, bucket, 1)
         level = self._window_level
         self._add_mass(blocks, new_p * (bucket <= level) - old_p * (old_bucket <= level))
         self.bucket[rows], self.priority[rows] = bucket, priority
         if self._block_min is not None:
-            self._refresh_min(both, np.concatenate([blocks, blocks]))
+            self._refresh_min(np.concatenate([old_bucket, bucket]), np.concatenate([blocks, blocks]))
 
     def _refresh_min(self, buckets, blocks):
         """Recompute the minimum priority of the touched (bucket, block) pairs and buckets."""
@@ -491,30 +499,47 @@ class ReplayBuffer:
             td = np.asarray(td_error, np.float64)
             if td.shape != idx.shape:
                 raise ValueError(f"td_error must have shape {idx.shape} like idx; got {td.shape}")
-            _check_finite("td_error", td)
-            if (td < 0).any():
-                raise ValueError("td_error must be non-negative (pass |delta|)")
+            # one pass each way: min is NaN if any entry is, and NaN fails every comparison
+            if td.size and not (td.min() >= 0 and td.max() < np.inf):
+                raise ValueError("td_error must be finite and non-negative (pass |delta|); "
+                                 "it contains NaN, inf or a negative value")
         drift = None
         if psi_new is not None:
-            drift = self._drift(idx, self._snapshot("psi_new", psi_new, len(idx), POLICY_KINDS[self.kind][1]))
-            drift = drift.astype(np.float32)
+            new = self._snapshot("psi_new", psi_new, len(idx), POLICY_KINDS[self.kind][1],
+                                 check=False, dtype=np.float64)
+            with np.errstate(invalid="ignore", over="ignore"):  # bad input is reported just below
+                drift = self._drift(idx, new).astype(np.float32)
+            # NaN or inf anywhere in psi_new makes its rows' drift NaN or inf: one check on (B,), not
+            # on every input; finite inputs so extreme that the KL overflows are caught here as well
+            if not np.isfinite(drift).all():
+                raise ValueError("psi_new contains NaN or inf (or log-stds so extreme its KL "
+                                 "overflows float64): no drift was written")
             self.drift[idx] = drift  # a row drawn twice gets the same drift: same snapshot, same policy
             self.drift_at[idx] = self.n_updates
         new_priority, new_bucket = td_error is not None and self.prioritized, psi_new is not None and self.windowed
         if not (new_priority or new_bucket):  # nothing the sampler reads has changed
             return drift
-        rows, where = _last_of_each(idx)  # a row drawn twice keeps its last TD error
+        rows, where = self._distinct(idx)  # a row drawn twice keeps its last TD error
         if new_priority:
             priority = td_priority(td[where], self.alpha, self.eps)
             self.max_priority = max(self.max_priority, float(priority.max()))
         else:
             priority = self.priority[rows]
         if new_bucket:
-            bucket = np.searchsorted(self.ladder, self.drift[rows]).astype(np.int8)
+            bucket = np.searchsorted(self.ladder, drift[where]).astype(np.int8)
         else:
             bucket = self.bucket[rows]
         self._set(rows, bucket, priority)
         return drift
+
+    def _distinct(self, idx):
+        """For rows drawn more than once, keep the last draw: the distinct rows (m,) and where in
+        idx (B,) their last draw is (m,). Each draw writes its position into its row's slot; NumPy
+        assigns repeated indices in order, so a row's slot ends up holding its last draw."""
+        draw = np.arange(len(idx), dtype=np.int32)
+        self._slot[idx] = draw
+        last = self._slot[idx] == draw
+        return idx[last], draw[last]
 
     def update_priorities(self, idx, td_error):
         """update(idx, td_error=td_error): idx (B,) rows sampled, td_error (B,) >= 0 their |delta|."""
@@ -522,15 +547,16 @@ class ReplayBuffer:
 
     def _drift(self, idx, new):
         """C(tau) of rows idx against new {key: (n, sum act_dims)}: all agents in one pass. (n,)"""
-        old = self.record[idx, self._psi_columns]  # only the snapshot: a fraction of the row
-        f = {k: slice(sl.start - self._psi_columns.start, sl.stop - self._psi_columns.start)
-             for k, sl in self._field.items() if k in POLICY_KINDS[self.kind][0]}
+        # only the snapshot, a fraction of the row; float64 once, so no ufunc below casts
+        old = self.record[idx, self._psi_columns].astype(np.float64)
+        f = self._psi_in_columns
         if self.kind == "gaussian":
-            terms = _kl_terms(old[:, f["mean"]], old[:, f["log_std"]], new["mean"], new["log_std"])
-            per_agent = np.maximum(np.add.reduceat(terms, self._act_starts, axis=1), 0.0)
-        else:
-            diff = old[:, f["mu"]] - np.asarray(new["mu"], np.float64)
-            per_agent = np.sqrt(np.add.reduceat(diff * diff, self._act_starts, axis=1))
+            # every term is one action dimension's KL (times 2), >= 0 but for rounding: clipped
+            # there, a row's sum over all agents' dimensions is 2N C(tau), with no per-agent pass
+            terms = _twice_kl_terms(old[:, f["mean"]], old[:, f["log_std"]], new["mean"], new["log_std"])
+            return np.maximum(terms, 0.0, out=terms).sum(axis=1) * (0.5 / self.n_agents)
+        diff = old[:, f["mu"]] - new["mu"]
+        per_agent = np.sqrt(np.add.reduceat(diff * diff, self._act_starts, axis=1))
         return per_agent.sum(axis=1) * (1.0 / self.n_agents)
 
     def update_drift(self, idx, psi_new):
@@ -545,7 +571,7 @@ class ReplayBuffer:
         far = np.asarray(far, bool)
         if far.shape != (len(idx), self.n_agents):
             raise ValueError(f"far must have shape ({len(idx)}, {self.n_agents}); got {far.shape}")
-        rows, where = _last_of_each(idx)
+        rows, where = self._distinct(idx)
         far = far[where]
         self._far_count += far.sum(axis=0) - self.far[rows].sum(axis=0)
         self.far[rows] = far
@@ -602,8 +628,11 @@ class ReplayBuffer:
         else:
             stride = self.size // self.median_rows
             sub = self.drift[int(self.rng.integers(stride)):self.size:stride]
-            sub = sub[:len(sub) - 1 + len(sub) % 2]  # an odd count: the median is one row's drift
-            median = float(np.partition(sub, len(sub) // 2)[len(sub) // 2])
+            # an odd count, so the median is one row's drift; copied, so the strided read is made
+            # once and the partition runs on contiguous memory
+            sub = np.array(sub[:len(sub) - 1 + len(sub) % 2])
+            sub.partition(len(sub) // 2)
+            median = float(sub[len(sub) // 2])
         self._last["median_drift"] = median
         if not self.windowed:
             return self.zeta
@@ -627,10 +656,10 @@ class ReplayBuffer:
             return self.rung
         i = self.rung + self._R
         if 0 <= i < len(self.ladder):
-            if self._count[:i + 1].sum() >= m:
+            held = np.cumsum(self._count[:len(self.ladder)])  # rows in the window at each rung
+            if held[i] >= m:
                 return self.rung
-            # the first bucket at which the window holds m rows
-            j = int(np.searchsorted(np.cumsum(self._count[:len(self.ladder)]), m))
+            j = int(np.searchsorted(held, m))  # the first rung whose window holds m rows
             if j < len(self.ladder):
                 return j - self._R
         drift = self.drift[:self.size]  # off the ladder: count exactly
@@ -670,10 +699,11 @@ class ReplayBuffer:
                 idx = sample_indices(self.priority[:self.size], window, batch_size, self.rng)
             if self.beta0 is not None:
                 weights = self._per_weights(idx, level)
-        rec = self.record[idx]
+        rec = self.record.take(idx, axis=0)
         # what the window saw: how old the batch is, and how stale the drift it was chosen by
-        self._last["sample_age"] = self.n_added - float(self.added_at[idx].mean())
-        self._last["sample_staleness"] = self.n_updates - float(self.drift_at[idx].mean())
+        added_at, drift_at = self._stamps.take(idx, axis=0).sum(axis=0) / batch_size
+        self._last["sample_age"] = self.n_added - float(added_at)
+        self._last["sample_staleness"] = self.n_updates - float(drift_at)
         agents = lambda name: [rec[:, sl] for sl in self._agent_slices[name]]
         keys = POLICY_KINDS[self.kind][0]
         psi = [{k: rec[:, self._agent_slices[k][i]] for k in keys} for i in range(self.n_agents)]
@@ -706,16 +736,17 @@ class ReplayBuffer:
         u = self.rng.random(batch_size) * below[-1]
         node = np.minimum(np.searchsorted(below, u, side="right"), len(top) - 1)
         u -= below[node] - top[node]
-        children = np.arange(FAN)
-        for mass in self._mass[-2::-1]:
-            child, u, _ = _choose(mass[node[:, None] * FAN + children], u)
+        for mass in self._mass[-2::-1]:  # a node's children are one contiguous run of FAN: one take
+            child, u = _choose(mass.reshape(-1, FAN).take(node, axis=0), u)
             node = node * FAN + child
-        rows = node[:, None] * FAN + children
-        child, u, weight = _choose(np.where(self.bucket[rows] <= level, self.priority[rows], 0.0), u)
+        weights = self.priority.reshape(-1, FAN).take(node, axis=0).astype(np.float64)
+        if self._count[level + 1:self._empty].any():  # some stored rows lie outside the window
+            weights *= self.bucket.reshape(-1, FAN).take(node, axis=0) <= level
+        child, u = _choose(weights, u)
         idx = node * FAN + child
         # Rounding (or a node whose window mass is only a rounding residue) can land a draw on a
         # row outside the window; redrawing those keeps the distribution exact.
-        missed = weight <= 0
+        missed = weights[np.arange(batch_size), child] <= 0
         if missed.any():
             idx[missed] = self._sample_fast(int(missed.sum()), level)
         return idx
@@ -806,7 +837,7 @@ class ReplayBuffer:
 
     def nbytes(self):
         """Bytes held by the buffer's arrays (the float32 `record` is the raw payload)."""
-        arrays = [self.record, self.priority, self.bucket, self.drift, self.added_at, self.drift_at,
+        arrays = [self.record, self.priority, self.bucket, self.drift, self._stamps, self._slot,
                   self._count, self._bucket_mass, *self._mass]
         arrays += [a for a in (self._block_min, self.far) if a is not None]
         return sum(a.nbytes for a in arrays)

@@ -543,10 +543,9 @@ def test_bad_sample_and_update_arguments():
         buf.sample(11)
     with pytest.raises(ValueError, match="batch_size"):
         buf.sample(0)
-    with pytest.raises(ValueError, match="td_error contains NaN"):
-        buf.update_priorities(np.arange(3), np.array([1.0, np.nan, 1.0]))
-    with pytest.raises(ValueError, match="non-negative"):
-        buf.update_priorities(np.arange(3), np.array([1.0, -1.0, 1.0]))
+    for bad in (np.nan, np.inf, -1.0):
+        with pytest.raises(ValueError, match="td_error must be finite and non-negative"):
+            buf.update_priorities(np.arange(3), np.array([1.0, bad, 1.0]))
     with pytest.raises(ValueError, match="td_error must have shape"):
         buf.update_priorities(np.arange(3), np.ones(4))
     with pytest.raises(ValueError, match=r"idx must lie in \[0, 10\)"):
@@ -558,6 +557,21 @@ def test_bad_sample_and_update_arguments():
     with pytest.raises(ValueError, match=r"psi_new\[0\] must be a dict with keys \['mu'\]"):
         buf.update_drift(np.arange(2), [dict(mean=np.zeros((2, 1)))])
     assert buf.size == 10 and not np.isnan(buf.drift).any()
+
+
+@pytest.mark.parametrize("key, value", [("mean", np.nan), ("mean", np.inf), ("mean", -np.inf),
+                                        ("log_std", np.nan), ("log_std", np.inf), ("log_std", -np.inf)])
+def test_non_finite_gaussian_psi_new_is_rejected_and_nothing_written(key, value):
+    """update checks psi_new through the drift it gives: every NaN or inf must make that non-finite."""
+    buf = ReplayBuffer([4, 2], [2, 1], 5, capacity=8, strategy="pcper", seed=0)
+    buf.add(**transitions(6))
+    before = (buf.drift.copy(), buf.priority.copy(), buf.bucket.copy())
+    psi_new = [dict(mean=np.zeros((6, d)), log_std=np.full((6, d), -1.0)) for d in (2, 1)]
+    psi_new[1][key][4, 0] = value
+    with pytest.raises(ValueError, match="psi_new contains NaN or inf"):
+        buf.update(np.arange(6), td_error=np.ones(6), psi_new=psi_new)
+    for a, b in zip(before, (buf.drift, buf.priority, buf.bucket)):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_module_imports_only_numpy_and_stdlib():
