@@ -260,23 +260,43 @@ def matmul_gflops(size=2048, iters=5):
     return 2 * size ** 3 * iters / (time.perf_counter() - start) / 1e9
 
 
+MATMULS = ("aten::bmm", "aten::baddbmm", "aten::mm", "aten::addmm")
+
+
+def matmul_seconds(learner, buf, iters):
+    """Seconds per update spent inside matmul kernels, by torch.profiler's self time. The profiler
+    slows the many small ops, not the long matmuls, so this is close to their unprofiled time."""
+    from torch.profiler import ProfilerActivity, profile
+    batches = [buf.sample(BATCH) for _ in range(iters)]
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for batch in batches:
+            learner.update(batch)
+    return sum(e.self_cpu_time_total for e in prof.key_averages() if e.key in MATMULS) / 1e6 / iters
+
+
 def bench_masac(iters, hidden):
     torch.set_num_threads(1)
     torch.manual_seed(0)
     tasks = {"3 agents (Simple Spread)": ([18] * 3, [5] * 3, 54),
              "6 agents (HalfCheetah 6x1)": ([9, 9, 8, 9, 9, 8], [1] * 6, 17)}
     print(f"\nMASAC update, batch {BATCH}, hidden {hidden}x{hidden}, 1 torch thread (median of {iters})")
-    stacked_ms = []
+    stacked_ms, all_flops = [], []
     for name, (obs_dims, act_dims, state_dim) in tasks.items():
         buf = random_rows(obs_dims, act_dims, state_dim, 4096)
         flops = update_flops(obs_dims, act_dims, state_dim, hidden, BATCH)
-        stacked = time_updates(MASAC(obs_dims, act_dims, state_dim, hidden=hidden), buf, iters)
+        learner = MASAC(obs_dims, act_dims, state_dim, hidden=hidden)
+        stacked = time_updates(learner, buf, iters)
         per_agent = time_updates(PerAgentMASAC(obs_dims, act_dims, state_dim, hidden=hidden), buf, iters)
+        in_matmuls = matmul_seconds(learner, buf, max(5, iters // 5))
         stacked_ms.append(stacked)
+        all_flops.append(flops)
         print(f"  {name:<27} stacked {stacked * 1e3:6.2f} ms ({flops / stacked / 1e9:5.1f} GFLOP/s)  "
               f"per-agent modules {per_agent * 1e3:6.2f} ms ({flops / per_agent / 1e9:5.1f} GFLOP/s)  "
               f"stacked / per-agent {stacked / per_agent:.2f}")
-    print(f"  6-agent / 3-agent stacked update: {stacked_ms[1] / stacked_ms[0]:.2f}")
+        print(f"  {'':<27} stacked: {in_matmuls * 1e3:.2f} ms of it inside matmul kernels "
+              f"({flops / in_matmuls / 1e9:.1f} GFLOP/s there)")
+    print(f"  6-agent / 3-agent stacked update: {stacked_ms[1] / stacked_ms[0]:.2f} "
+          f"(their matmul FLOPs: {all_flops[1] / all_flops[0]:.2f})")
     print(f"  one 2048x2048 fp32 matmul, 1 thread: {matmul_gflops():.1f} GFLOP/s")
 
 

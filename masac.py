@@ -68,9 +68,9 @@ class StackedMLP(nn.Module):
     def forward(self, x):
         """x: (n, B, in), or (1, B, in) to give every network the same input."""
         for layer, (w, b) in enumerate(zip(self.weights, self.biases)):
-            x = torch.baddbmm(b, x, w) if x.shape[0] == w.shape[0] else torch.matmul(x, w) + b
+            x = torch.baddbmm(b, x.expand(w.shape[0], -1, -1), w)  # bias added inside the matmul
             if layer < len(self.weights) - 1:
-                x = F.relu(x)
+                x = x.relu_()  # in place: baddbmm's backward needs its inputs, not its output
         return x
 
 
