@@ -62,27 +62,29 @@ def filled_buffer(strategy, rows, seed=0):
     return fill(ReplayBuffer([OBS] * AGENTS, [ACT] * AGENTS, STATE, rows, strategy=strategy, seed=seed), seed)
 
 
-def time_loop(buf, iters, full):
-    """Median seconds of one iteration, and of its phases (full: controller + sample + update)."""
+def time_loop(buf, iters, controller=True, update=True, drift=True):
+    """Seconds of each iteration (iters,) and of its phases: update_radius (if controller), sample,
+    and update (if update) with the batch's TD error and, if drift, its fresh snapshot (a plain PER
+    buffer's update has no snapshot). The total is the sum of the phases, per iteration."""
     rng = np.random.default_rng(1)
     td = rng.exponential(1.0, (16, BATCH))
     noise = rng.standard_normal((16, AGENTS, BATCH, ACT)).astype(np.float32) * 0.05
     phases = {"controller": [], "sample": [], "update": [], "total": []}
     for t in range(iters):
         start = time.perf_counter()
-        if full:
+        if controller:
             buf.update_radius()
         sampled = time.perf_counter()
         batch = buf.sample(BATCH)
-        updated = time.perf_counter()
-        if full:  # update_priorities and update_drift in one call, as a learner makes it
+        seconds = [sampled - start, time.perf_counter() - sampled, 0.0]
+        if update:  # update_priorities and update_drift in one call, as a learner makes it
             psi_new = [dict(mean=p["mean"] + noise[t % 16, i], log_std=p["log_std"]) for i, p in enumerate(batch.psi)]
-            updated = time.perf_counter()
-            buf.update(batch.idx, td_error=td[t % 16], psi_new=psi_new)
-        end = time.perf_counter()
-        for name, seconds in zip(phases, (sampled - start, updated - sampled, end - updated, end - start)):
-            phases[name].append(seconds)
-    return {name: float(np.median(v)) for name, v in phases.items()}
+            start = time.perf_counter()
+            buf.update(batch.idx, td_error=td[t % 16], psi_new=psi_new if drift else None)
+            seconds[2] = time.perf_counter() - start
+        for name, s in zip(phases, seconds + [sum(seconds)]):
+            phases[name].append(s)
+    return {name: np.array(v) for name, v in phases.items()}
 
 
 def buf_gb(rows):
@@ -91,27 +93,32 @@ def buf_gb(rows):
     return rows * width * 4 / 1e9
 
 
-def bench_replay(sizes, iters):
-    """The replay side per learner iteration, against uniform sample(128) in the same run."""
+def bench_replay(sizes, iters, rounds=5):
+    """The replay side per learner iteration, against uniform sample(128) in the same run. The
+    cases take turns, rounds times, so a drift in the machine's speed touches all of them alike."""
+    cases = {"uniform sample(128)": ("uniform", dict(controller=False, update=False)),
+             "per sample + priorities": ("per", dict(controller=False, drift=False)),  # the sum tree alone
+             "per iteration": ("per", {}), "pcper iteration": ("pcper", {})}
     print(f"{'rows':>9} {'case':<28} {'median us':>10} {'x uniform':>10}")
     for rows in sizes:
-        results = {}
-        for strategy, full in (("uniform", False), ("per", True), ("pcper", True)):
-            buf = filled_buffer(strategy, rows)
-            time_loop(buf, iters // 10, full)  # warm caches and let zeta settle
-            results[strategy] = time_loop(buf, iters, full)
-            if strategy == "pcper":
-                s = buf.stats()
-                memory = buf.nbytes() / buf.record.nbytes
-            del buf
-        for strategy, label in (("uniform", "uniform sample(128)"), ("per", "per iteration"),
-                                ("pcper", "pcper iteration")):
-            total = results[strategy]["total"]
-            print(f"{rows:>9} {label:<28} {total * 1e6:>10.1f} {total / results['uniform']['total']:>10.2f}")
-        parts = ", ".join(f"{k} {results['pcper'][k] * 1e6:.0f}" for k in ("controller", "sample", "update"))
+        bufs = {strategy: filled_buffer(strategy, rows) for strategy in ("uniform", "per", "pcper")}
+        for strategy, flags in cases.values():  # warm caches and let zeta settle
+            time_loop(bufs[strategy], iters // 10, **flags)
+        times = {case: [] for case in cases}
+        for _ in range(rounds):
+            for case, (strategy, flags) in cases.items():
+                times[case].append(time_loop(bufs[strategy], max(1, iters // rounds), **flags))
+        median = {case: {k: float(np.median(np.concatenate([t[k] for t in ts]))) for k in ts[0]}
+                  for case, ts in times.items()}
+        uniform = median["uniform sample(128)"]["total"]
+        for case, m in median.items():
+            print(f"{rows:>9} {case:<28} {m['total'] * 1e6:>10.1f} {m['total'] / uniform:>10.2f}")
+        parts = ", ".join(f"{k} {median['pcper iteration'][k] * 1e6:.0f}" for k in ("controller", "sample", "update"))
         print(f"{rows:>9} pcper phases (median us): {parts}")
+        s, memory = bufs["pcper"].stats(), bufs["pcper"].nbytes() / bufs["pcper"].record.nbytes
         print(f"{rows:>9} pcper: zeta={s['zeta']:.3g} window={s['window_frac']:.2f} "
               f"memory={memory:.3f}x the float32 payload ({buf_gb(rows):.2f} GB)")
+        del bufs
 
 
 # --- MASAC: the stacked learner against one module per network --------------------------------
