@@ -512,8 +512,8 @@ class ReplayBuffer:
             # NaN or inf anywhere in psi_new makes its rows' drift NaN or inf: one check on (B,), not
             # on every input; finite inputs so extreme that the KL overflows are caught here as well
             if not np.isfinite(drift).all():
-                raise ValueError("psi_new contains NaN or inf (or log-stds so extreme its KL "
-                                 "overflows float64): no drift was written")
+                raise ValueError("psi_new contains NaN or inf (or values so extreme that the KL "
+                                 "overflows): no drift was written")
             self.drift[idx] = drift  # a row drawn twice gets the same drift: same snapshot, same policy
             self.drift_at[idx] = self.n_updates
         new_priority, new_bucket = td_error is not None and self.prioritized, psi_new is not None and self.windowed
