@@ -6,7 +6,8 @@
 
 Three parts:
 - replay: one buffer iteration (update_radius, sample(128), update(idx, td_error, psi_new)) for
-  `pcper` and `per` against uniform sample(128), at 1e5 and 1e6 Simple Spread-shaped rows;
+  `pcper` and `per`, and `per`'s sum tree alone (sample(128), update(idx, td_error)), against
+  uniform sample(128), at 1e5 and 1e6 Simple Spread-shaped rows;
 - masac: the stacked MASAC update against one module per network (PerAgentMASAC, below);
 - cost (the paper's Section IV.C): per training update, each strategy's replay side (everything
   run.py's Run.learn does besides the MASAC update, plus the step's add) as a fraction of that update,
