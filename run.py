@@ -524,8 +524,9 @@ def plot_curves(runs, env, strategies, path, title):
         k = min(len(c[0]) for c in curves)  # the steps every seed reached
         steps, returns = curves[0][0][:k], np.array([c[1][:k] for c in curves])
         mean, std = returns.mean(0), returns.std(0)
-        ax.plot(steps, mean, label=f"{s} (n={len(curves)})")
-        ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+        color = f"C{list(STRATEGIES).index(s)}"  # a strategy keeps its colour in Fig. 2 and Fig. 3
+        ax.plot(steps, mean, label=f"{s} (n={len(curves)})", color=color)
+        ax.fill_between(steps, mean - std, mean + std, alpha=0.2, color=color)
     ax.set_xlabel("environment steps")
     ax.set_ylabel(f"evaluation return ({aggregation} over agents)")
     ax.set_title(title)

@@ -174,6 +174,21 @@ def test_report_writes_every_figure(tmp_path):
             assert f.read(8) == b"\x89PNG\r\n\x1a\n" and os.path.getsize(os.path.join(out, name)) > 10_000
 
 
+def test_a_strategy_keeps_its_colour_in_both_figures(tmp_path, monkeypatch):
+    import matplotlib.figure
+    colours = []  # per saved figure: {label: colour}
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", lambda fig, path, **kw: colours.append(
+        {line.get_label(): line.get_color() for line in fig.axes[0].lines}))
+    for replay in ("pcper", "uniform", "is"):
+        fake_run(tmp_path, "spread", replay, 0, [-20, -15])
+    runs = run.load_runs(tmp_path)
+    run.plot_curves(runs, "spread", list(run.STRATEGIES), tmp_path / "a.png", "Fig. 2")
+    run.plot_curves(runs, "spread", ["pcper", "pc", "per", "uniform"], tmp_path / "b.png", "Fig. 3")
+    fig2, fig3 = colours
+    assert fig2["pcper (n=1)"] == fig3["pcper (n=1)"] and fig2["uniform (n=1)"] == fig3["uniform (n=1)"]
+    assert len(set(fig2.values())) == 3
+
+
 def test_report_of_an_empty_folder_says_so(tmp_path):
     proc = subprocess.run([sys.executable, os.path.join(HERE, "run.py"), "report", str(tmp_path)], cwd=HERE,
                           capture_output=True, text=True, timeout=120)
