@@ -490,6 +490,7 @@ def table_markdown(runs):
     for env, by_replay in table.items():
         present = [b for b in BASELINES if by_replay.get(b)]
         if "pcper" not in by_replay or not present:
+            lines.append(f"- {env}: no comparison (it needs pcper and at least one of {', '.join(BASELINES)})")
             continue
         best = max(present, key=lambda b: np.mean(by_replay[b]))
         ours, theirs = np.mean(by_replay["pcper"]), np.mean(by_replay[best])

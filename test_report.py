@@ -136,6 +136,13 @@ def test_one_seed_gives_no_interval_and_no_std(tmp_path):
     assert "no interval" in text and "clear difference" not in text
 
 
+def test_a_task_without_a_baseline_says_there_is_no_comparison(tmp_path):
+    fake_run(tmp_path, "spread", "pcper", 0, [-10] * 5)
+    fake_run(tmp_path, "spread", "per", 0, [-12] * 5)  # an ablation, not a baseline
+    text = run.table_markdown(run.load_runs(tmp_path))
+    assert "- spread: no comparison" in text and "average improvement" not in text
+
+
 def test_final_return_ignores_evaluations_before_learning_starts(tmp_path):
     fake_run(tmp_path, "spread", "pcper", 0, [-40, -30, -20, -10])  # evaluations at 100..400
     (run_dir,) = run.load_runs(tmp_path)
