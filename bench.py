@@ -4,7 +4,7 @@
     python bench.py --quick    # small sizes, few iterations, nothing written: a smoke run (seconds)
     python bench.py --only cost --out /tmp/cost
 
-Three parts:
+Four parts:
 - replay: one buffer iteration (update_radius, sample(128), update(idx, td_error, psi_new)) for
   `pcper` and `per`, and `per`'s sum tree alone (sample(128), update(idx, td_error)), against
   uniform sample(128), at 1e5 and 1e6 Simple Spread-shaped rows;
@@ -12,7 +12,9 @@ Three parts:
 - cost (the paper's Section IV.C): per training update, each strategy's replay side (everything
   run.py's Run.learn does besides the MASAC update, plus the step's add) as a fraction of that update,
   by buffer size and agent count; the drift refresh's cost and the staleness it leaves; and run.py's
-  training loop in steps per second per strategy."""
+  training loop in steps per second per strategy;
+- checkpoint: the size of run.py's checkpoint files and the time to write and read them, by rows
+  stored in a buffer of the paper's capacity."""
 
 import argparse
 import copy
@@ -33,8 +35,8 @@ from pcper import STRATEGIES, ReplayBuffer
 AGENTS, OBS, ACT, STATE, BATCH = 3, 18, 5, 54, 128
 
 
-def fill(buf, seed=0, chunk=100_000):
-    """Fill buf to capacity with random rows whose cached drift spreads over several orders of
+def fill(buf, seed=0, chunk=100_000, rows=None):
+    """Fill buf to `rows` rows (default: its capacity) with random rows whose cached drift spreads over several orders of
     magnitude, and exponential priorities. One random chunk is added again and again: the contents
     do not change what the buffer costs, and generating fresh noise would dominate the fill time."""
     rng = np.random.default_rng(seed)
@@ -49,8 +51,9 @@ def fill(buf, seed=0, chunk=100_000):
     psi_new = [dict(mean=p["mean"] + scale * f(a) * 0.4, log_std=p["log_std"]) for p, a in zip(psi, buf.act_dims)]
     head = lambda xs, m: [x[:m] for x in xs]
     heads = lambda ps, m: [{k: v[:m] for k, v in p.items()} for p in ps]
-    while buf.size < buf.capacity:
-        start, m = buf.size, min(n, buf.capacity - buf.size)
+    rows = buf.capacity if rows is None else rows
+    while buf.size < rows:
+        start, m = buf.size, min(n, rows - buf.size)
         buf.add(head(obs, m), head(act, m), rew[:m], head(next_obs, m), state[:m], next_state[:m],
                 np.zeros(m, bool), heads(psi, m))
         buf.update_drift(np.arange(start, start + m), heads(psi_new, m))
@@ -319,10 +322,11 @@ def make_run(strategy, agents, rows, hidden, refresh_rows=None, refresh_every=No
     refresh += [] if refresh_every is None else ["--refresh-every", str(refresh_every)]
     args = parser.parse_args(["--env", "spread", "--env-option", f"N={agents}", "--replay", strategy,
                               "--buffer-size", str(rows), "--hidden", str(hidden), *refresh,
-                              "--learning-starts", "0", "--steps", never, "--eval-every", never,
+                              "--steps", never, "--eval-every", never,
                               "--log-every", never, "--checkpoint-every", never, "--no-progress"])
     args.replay = args.replay[0]
     run.check_args(parser, args)
+    args.learning_starts = 0  # the buffer is filled below, so training may start at step 1
     r = run.Run(args, run_dir=None)
     r.save = lambda: None  # nothing is written
     fill(r.buffer)
@@ -539,13 +543,48 @@ def bench_cost(quick, out):
         print(f"wrote {out}/cost.md and {out}/cost.png")
 
 
+# --- checkpoints -----------------------------------------------------------------------------------
+
+def bench_checkpoint(sizes, capacity, repeats):
+    """run.py's checkpoint of a pcper run (checkpoint.pt and buffer-<step>.npz) whose buffer has
+    `capacity` rows of room and holds `rows`: the files' sizes, and the seconds to write and to read
+    them (medians over `repeats`)."""
+    import tempfile
+    lines = ["## Checkpoints", "",
+             f"run.py's checkpoint of a Simple Spread `pcper` run, paper settings, buffer capacity {capacity:.0e}:",
+             "", "| rows stored | buffer file | checkpoint.pt | write | read |", "|---:|---:|---:|---:|---:|"]
+    parser = run.build_parser()
+    for rows in sizes:
+        args = parser.parse_args(["--buffer-size", str(capacity), "--no-progress"])
+        args.replay = args.replay[0]
+        run.check_args(parser, args)
+        with tempfile.TemporaryDirectory() as folder:
+            r = run.Run(args, folder)
+            fill(r.buffer, rows=rows)
+            writes, reads = [], []
+            for _ in range(repeats):
+                start = time.perf_counter()
+                r.save()
+                writes.append(time.perf_counter() - start)
+                start = time.perf_counter()
+                r.load()
+                reads.append(time.perf_counter() - start)
+            sizes_mb = [os.path.getsize(os.path.join(folder, name)) / 1e6 for name in ("buffer-0.npz", "checkpoint.pt")]
+        lines.append(f"| {rows:.0e} | {sizes_mb[0]:.1f} MB | {sizes_mb[1]:.1f} MB | {np.median(writes):.2f} s "
+                     f"| {np.median(reads):.2f} s |")
+        del r
+    print("\n" + "\n".join(lines), flush=True)
+    return lines
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="small sizes and few iterations (smoke run)")
     parser.add_argument("--iters", type=int, default=3000, help="timed iterations per replay case")
     parser.add_argument("--out", default=None, help="where cost.md and cost.png go (default: results; "
                         "none with --quick)")
-    parser.add_argument("--only", choices=["replay", "masac", "cost"], default=None, help="run one section")
+    parser.add_argument("--only", choices=["replay", "masac", "cost", "checkpoint"], default=None,
+                        help="run one section")
     args = parser.parse_args()
     out = args.out or (None if args.quick else "results")
     if args.only in (None, "replay"):
@@ -554,6 +593,8 @@ def main():
         bench_masac(*((5, 64) if args.quick else (100, 256)))
     if args.only in (None, "cost"):
         bench_cost(args.quick, out)
+    if args.only in (None, "checkpoint"):
+        bench_checkpoint(*(([100, 10_000], 100_000, 1) if args.quick else ([100, 100_000, 1_000_000], 5_000_000, 3)))
 
 
 if __name__ == "__main__":

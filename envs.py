@@ -20,6 +20,9 @@ TASKS = {
     "hopper": dict(agent_obsk=1),
     "pusher": dict(agent_obsk=1),
 }
+# the range each numeric option may take (low, high; None: unbounded)
+OPTION_RANGES = {"N": (1, None), "max_cycles": (1, None), "local_ratio": (0, 1), "n_walkers": (1, None),
+                 "agent_obsk": (0, None)}
 _MAMUJOCO = {"halfcheetah": ("HalfCheetah", "6x1"), "hopper": ("Hopper", "3x1"), "pusher": ("Pusher", "3p")}
 
 
@@ -30,8 +33,30 @@ def _parallel_env(name, options):
     if name == "multiwalker":
         from pettingzoo.sisl import multiwalker_v9
         return multiwalker_v9.parallel_env(**options)
+    _silence_mamujoco_notices()
     from gymnasium_robotics import mamujoco_v1
     return mamujoco_v1.parallel_env(*_MAMUJOCO[name], **options)
+
+
+def _silence_mamujoco_notices():
+    """Two notices that say nothing about these tasks, printed on every run: gymnasium-robotics'
+    import-time note on the Adroit hand tasks' rewards, and MuJoCo's deprecation warning for the
+    `settotalmass` attribute of the HalfCheetah model. Every other MuJoCo warning is still printed."""
+    import sys
+
+    import mujoco
+    try:
+        from farama_notifications import notifications
+    except ImportError:
+        notifications = {}
+    notes = notifications.get("gymnasium_robotics", {})
+    for version in [v for v, text in notes.items() if text.startswith("AdroitHand")]:
+        del notes[version]
+
+    def warn(message):
+        if "'settotalmass' is deprecated" not in message:
+            print(f"WARNING: {message}", file=sys.stderr)
+    mujoco.set_mju_user_warning(warn)
 
 
 class TaskEnv:

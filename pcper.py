@@ -174,6 +174,9 @@ class Batch:
     weights: np.ndarray
 
 
+_TINY, _HUGE = float(np.finfo(np.float32).tiny), float(np.finfo(np.float32).max)  # priorities are float32
+
+
 def _check_int(name, value, low):
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
         raise ValueError(f"{name} must be an integer >= {low}; got {value!r}")
@@ -252,6 +255,11 @@ class ReplayBuffer:
             raise ValueError(f"beta0 must be None (off) or in [0, 1]; got {beta0!r}")
         if refresh_rows != "all":
             _check_int("refresh_rows (or 'all')", refresh_rows, 0)
+        if STRATEGIES[strategy]["prioritized"] and np.float32(eps) ** np.float32(alpha) < _TINY:
+            # a row with zero TD error would get priority 0 in float32: it could never be drawn
+            raise ValueError(f"alpha={alpha} and eps={eps} give the smallest priority eps**alpha = "
+                             f"{eps ** alpha:.3g}, below float32's smallest normal number ({_TINY:.3g}); "
+                             "use a larger eps or a smaller alpha")
         self.kind, self.strategy = kind, strategy
         self.prioritized = STRATEGIES[strategy]["prioritized"]
         self.windowed = STRATEGIES[strategy]["windowed"]
@@ -331,6 +339,10 @@ class ReplayBuffer:
         self._refresh_cursor, self._refresh_calls = 0, 0
         self._last = dict(median_drift=float("nan"), rung_eff=0, clamped=False,
                           sample_age=float("nan"), sample_staleness=float("nan"))
+
+    def __len__(self):
+        """The number of rows stored."""
+        return self.size
 
     # --- the ladder -----------------------------------------------------------------------------
 
@@ -485,8 +497,13 @@ class ReplayBuffer:
         rows = blocks[:, None] * FAN + np.arange(FAN)
         inside = self.bucket[rows] == buckets[:, None]
         self._block_min[buckets, blocks] = np.where(inside, self.priority[rows], np.inf).min(axis=1)
-        for b in np.unique(buckets):  # the few buckets touched, not rows
-            self._bucket_min[b] = self._block_min[b].min()
+        used = max(self._used_blocks(), int(blocks.max()) + 1)  # add() calls this before size grows
+        for b in np.unique(buckets):  # the few buckets touched, not rows; only blocks that hold rows
+            self._bucket_min[b] = self._block_min[b, :used].min()
+
+    def _used_blocks(self):
+        """Blocks that hold stored rows: the rest have zero mass and no rows."""
+        return -(-self.size // FAN)
 
     def update(self, idx, td_error=None, psi_new=None):
         """After a learner update on the sampled rows idx (B,): set their TD priority from
@@ -522,6 +539,9 @@ class ReplayBuffer:
         rows, where = self._distinct(idx)  # a row drawn twice keeps its last TD error
         if new_priority:
             priority = td_priority(td[where], self.alpha, self.eps)
+            if priority.max() > _HUGE:
+                raise ValueError(f"td_error up to {td.max():.3g} with alpha={self.alpha} gives a priority "
+                                 "beyond float32's range: nothing was written")
             self.max_priority = max(self.max_priority, float(priority.max()))
         else:
             priority = self.priority[rows]
@@ -733,6 +753,8 @@ class ReplayBuffer:
                              "(min_window and clamp_zeta are off): nothing to sample")
         top = self._mass[-1]
         below = np.cumsum(top)
+        if not below[-1] > 0:
+            raise ValueError("the window holds no row with positive priority: nothing to sample")
         u = self.rng.random(batch_size) * below[-1]
         node = np.minimum(np.searchsorted(below, u, side="right"), len(top) - 1)
         u -= below[node] - top[node]
@@ -795,13 +817,15 @@ class ReplayBuffer:
 
     def save(self, path):
         """Write the whole state to one .npz, atomically: a crash mid-write leaves the old file."""
-        n = self.size
+        # only what the stored rows occupy: blocks past them hold zero mass, so a file's size follows
+        # the rows stored, not the capacity
+        n, used = self.size, self._used_blocks()
         arrays = dict(record=self.record[:n], drift=self.drift[:n], added_at=self.added_at[:n],
                       drift_at=self.drift_at[:n], priority=self.priority[:n], bucket=self.bucket[:n],
-                      count=self._count, bucket_mass=self._bucket_mass)
-        arrays.update({f"mass{l}": m for l, m in enumerate(self._mass)})
+                      count=self._count, bucket_mass=self._bucket_mass[:used])
+        arrays.update({f"mass{l}": m[:-(-used // FAN ** l)] for l, m in enumerate(self._mass)})
         if self._block_min is not None:
-            arrays.update(block_min=self._block_min, bucket_min=self._bucket_min)
+            arrays.update(block_min=self._block_min[:, :used], bucket_min=self._bucket_min)
         if self.far is not None:
             arrays.update(far=self.far[:n], far_count=self._far_count)
         meta = dict(config=self._config(), scalars={k: getattr(self, k) for k in self._SCALARS},
@@ -823,11 +847,14 @@ class ReplayBuffer:
             n = meta["scalars"]["size"]
             for name in ("record", "drift", "added_at", "drift_at", "priority", "bucket"):
                 getattr(buf, name)[:n] = f[name]
-            buf._count[:], buf._bucket_mass[:] = f["count"], f["bucket_mass"]
+            buf._count[:] = f["count"]
+            buf._bucket_mass[:len(f["bucket_mass"])] = f["bucket_mass"]
             for l, m in enumerate(buf._mass):
-                m[:] = f[f"mass{l}"]
+                saved = f[f"mass{l}"]
+                m[:len(saved)] = saved
             if buf._block_min is not None:
-                buf._block_min[:], buf._bucket_min[:] = f["block_min"], f["bucket_min"]
+                block_min = f["block_min"]
+                buf._block_min[:, :block_min.shape[1]], buf._bucket_min[:] = block_min, f["bucket_min"]
             if buf.far is not None:
                 buf.far[:n], buf._far_count[:] = f["far"], f["far_count"]
         for k, v in meta["scalars"].items():

@@ -7,7 +7,11 @@
 Each run writes runs/<env>__<replay>__<seed>__<time>/: config.json, progress.csv (one row per
 --log-every steps; identical for the same seed on the same machine), timing.csv (wall-clock
 throughput, kept apart so progress.csv stays reproducible), checkpoint.pt and buffer-<step>.npz.
-Ctrl-C (or --stop-at) stops cleanly; --resume continues exactly where the run stopped.
+Ctrl-C, SIGTERM or --stop-at stops cleanly with a checkpoint; a checkpoint is also written every
+--checkpoint-minutes of wall time, so even a kill -9 loses little. --resume continues exactly where
+the last checkpoint left the run.
+
+    python run.py report RUNS_DIR --out DIR         # Table I and the figures from measured runs
 """
 
 import argparse
@@ -23,16 +27,29 @@ import time
 import numpy as np
 import torch
 
-from envs import TASKS, make_env
+from envs import OPTION_RANGES, TASKS, make_env
 from masac import MASAC
 from pcper import STRATEGIES, ReplayBuffer
 
+# what --resume may be given: how far and how the run goes on, never what it is (config.json holds that)
+RESUME_FLAGS = ("--steps", "--stop-at", "--checkpoint-minutes", "--no-progress")
 BUDGETS = {"spread": 400_000, "multiwalker": 300_000, "halfcheetah": 400_000, "hopper": 400_000, "pusher": 300_000}
 
 
 class Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit status 2, no usage dump or traceback
         self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """--help shows a flag's default where there is one to show: not for on/off switches, not for
+    flags whose help already says what the default is."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if action.nargs == 0 or action.default in (None, [], argparse.SUPPRESS) or "default" in text:
+            return text
+        return text + " (default: %(default)s)"
 
 
 def positive(kind):
@@ -69,14 +86,16 @@ def env_option(text):
 
 
 def build_parser():
-    p = Parser(description=__doc__.split("\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-               allow_abbrev=False)
+    p = Parser(description=__doc__.split("\n")[0], formatter_class=HelpFormatter, allow_abbrev=False,
+               epilog="python run.py report RUNS_DIR [--out DIR] writes Table I and the figures from the runs "
+                      "under RUNS_DIR (python run.py report --help).")
     a = p.add_argument
     a("--env", choices=list(TASKS), default="spread", help="the task")
     a("--env-option", type=env_option, action="append", default=[], metavar="KEY=VALUE",
       help="a task option, e.g. N=4 or max_cycles=50 (spread), n_walkers=4, agent_obsk=2")
     a("--replay", type=replay_list, default=["pcper"],
-      help=f"the replay strategy ({', '.join(STRATEGIES)}); a comma-separated list or 'all' runs a grid")
+      help=f"the replay strategy ({', '.join(STRATEGIES)}; default: pcper); a comma-separated list or 'all' "
+           "runs a grid")
     a("--steps", "--total-timesteps", dest="steps", type=positive(int), default=None,
       help="environment steps (default: the paper's budget for the task)")
     a("--seed", type=non_negative_int, default=0, help="seeds the env, the networks and the buffer")
@@ -89,13 +108,15 @@ def build_parser():
     a("--eval-episodes", type=positive(int), default=10, help="episodes per evaluation")
     a("--log-every", type=positive(int), default=1000, help="steps between progress.csv rows")
     a("--checkpoint-every", type=positive(int), default=50_000, help="steps between checkpoints")
+    a("--checkpoint-minutes", type=positive(float), default=10.0,
+      help="also checkpoint after this many minutes of wall time since the last checkpoint")
     a("--batch-size", type=positive(int), default=128, help="minibatch size")
     a("--buffer-size", type=positive(int), default=5_000_000, help="replay capacity")
     a("--learning-starts", type=non_negative_int, default=5000,
       help="steps collected by the initial actors before the first update")
     a("--learning-rate", "--lr", dest="lr", type=positive(float), default=1e-3, help="Adam learning rate")
-    a("--gamma", type=positive(float), default=0.99, help="discount")
-    a("--tau", type=positive(float), default=0.005, help="Polyak coefficient of the target critics")
+    a("--gamma", type=positive(float), default=0.99, help="discount, in (0, 1]")
+    a("--tau", type=positive(float), default=0.005, help="Polyak coefficient of the target critics, in (0, 1]")
     a("--hidden", type=positive(int), default=256, help="units in each of the two hidden layers")
     a("--alpha", dest="alpha0", type=positive(float), default=1.0, help="initial entropy coefficient")
     a("--no-autotune", dest="autotune", action="store_false", help="keep alpha fixed")
@@ -121,17 +142,20 @@ def build_parser():
     a("--refer-beta0", type=float, default=0.3, help="ReF-ER: initial beta, in [0, 1]")
     a("--strict-window", action="store_true",
       help="drop batch rows whose fresh drift is above zeta_eff (Definition 1 exactly); logs the fraction dropped")
-    a("--device", default="cpu", help="torch device: cpu, or cuda when present")
+    a("--device", default="cpu", help="torch device: cpu, or cuda (cuda:N) when present")
     a("--threads", type=positive(int), default=1, help="torch CPU threads")
     a("--runs-dir", default="runs", help="where run folders go")
-    a("--resume", metavar="RUN_DIR", default=None, help="continue the run in RUN_DIR (other flags but --steps and --stop-at are ignored)")
+    a("--resume", metavar="RUN_DIR", default=None,
+      help="continue the run in RUN_DIR from its checkpoint (or start it over there if it has none); "
+           f"only {', '.join(RESUME_FLAGS)} may be given with it")
     a("--stop-at", type=positive(int), default=None, help="stop cleanly after this step, as Ctrl-C would; resumable")
     a("--no-progress", dest="progress", action="store_false", help="no progress bar")
     return p
 
 
 def check_args(parser, args):
-    """What argparse's types cannot see; failures are one-line errors with exit status 2."""
+    """What argparse's types cannot see; failures are one-line errors with exit status 2. Runs
+    before a run folder is made, so a start that fails leaves nothing behind."""
     if not 0 <= args.refer_beta0 <= 1:
         parser.error(f"--refer-beta0 must be in [0, 1]; got {args.refer_beta0}")
     if not args.kappa > 1:
@@ -140,15 +164,69 @@ def check_args(parser, args):
         parser.error(f"--per-alpha must be >= 0; got {args.per_alpha}")
     if args.per_beta0 is not None and not 0 <= args.per_beta0 <= 1:
         parser.error(f"--per-beta0 must be in [0, 1]; got {args.per_beta0}")
-    if args.device.startswith("cuda") and not torch.cuda.is_available():
-        parser.error(f"--device {args.device}: no CUDA device is available here")
+    if STRATEGIES[args.replay]["prioritized"] and np.float32(args.per_eps) ** np.float32(args.per_alpha) < 1.2e-38:
+        parser.error(f"--per-eps {args.per_eps} and --per-alpha {args.per_alpha} make the smallest priority "
+                     "eps**alpha underflow float32; use a larger --per-eps or a smaller --per-alpha")
+    if not args.gamma <= 1:
+        parser.error(f"--gamma must be in (0, 1]; got {args.gamma}")
+    if not args.tau <= 1:
+        parser.error(f"--tau must be in (0, 1]; got {args.tau}")
+    check_device(parser, args.device)
     if args.batch_size > args.buffer_size:
         parser.error(f"--batch-size {args.batch_size} is larger than --buffer-size {args.buffer_size}")
+    if args.min_window is not None and args.min_window > args.buffer_size:
+        parser.error(f"--min-window {args.min_window} is larger than --buffer-size {args.buffer_size}")
+    if args.learning_starts < args.batch_size:
+        parser.error(f"--learning-starts {args.learning_starts} is below --batch-size {args.batch_size}: "
+                     "the first update would sample more rows than are stored")
     if args.steps is None:
         args.steps = BUDGETS[args.env]
-    unknown = {k for k, _ in args.env_option} - set(TASKS[args.env])
+    if args.steps <= args.learning_starts:
+        parser.error(f"--steps {args.steps} is not above --learning-starts {args.learning_starts}: "
+                     "the run would never train")
+    check_env_options(parser, args.env, args.env_option)
+
+
+def check_device(parser, device):
+    """--device: cpu, cuda or cuda:N, and a CUDA device only where one is present."""
+    try:
+        kind = torch.device(device)
+    except (RuntimeError, ValueError):
+        kind = None
+    if kind is None or kind.type not in ("cpu", "cuda"):
+        parser.error(f"--device must be cpu, cuda or cuda:N; got {device!r}")
+    if kind.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if (kind.index or 0) >= count:
+            parser.error(f"--device {device}: {count} CUDA device(s) are available here")
+
+
+def check_env_options(parser, env, options):
+    """--env-option: known keys, each value of its default's type (int where the default is an int)."""
+    allowed = TASKS[env]
+    unknown = {k for k, _ in options} - set(allowed)
     if unknown:
-        parser.error(f"--env-option {sorted(unknown)} not known for --env {args.env}; allowed: {sorted(TASKS[args.env])}")
+        parser.error(f"--env-option {sorted(unknown)} not known for --env {env}; allowed: {sorted(allowed)}")
+    for key, value in options:
+        default = allowed[key]
+        kinds = {bool: (bool,), int: (int,), float: (int, float)}.get(type(default), (type(default),))
+        if not isinstance(value, kinds) or (bool not in kinds and isinstance(value, bool)):
+            parser.error(f"--env-option {key}={value}: must be {kinds[-1].__name__} for --env {env} "
+                         f"(default {key}={default})")
+        low, high = OPTION_RANGES.get(key, (None, None))
+        if (low is not None and value < low) or (high is not None and value > high):
+            parser.error(f"--env-option {key}={value}: must be {'in' if high is not None else '>='} "
+                         f"{f'[{low}, {high}]' if high is not None else low}")
+
+
+def task_env(args):
+    """The run's task; one that refuses its --env-option values raises ValueError naming them."""
+    try:
+        return make_env(args.env, **dict(args.env_option))
+    except Exception as e:  # each task library fails in its own way (ValueError, TypeError, assertions)
+        options = " ".join(f"--env-option {k}={v}" for k, v in args.env_option)
+        raise ValueError(f"--env {args.env} {options}: the task cannot be made with these options "
+                         f"({first_line(e)})") from None
 
 
 def episode_seed(seed, episode):
@@ -186,9 +264,7 @@ class Run:
         self.args, self.dir = args, run_dir
         torch.manual_seed(args.seed)
         torch.set_num_threads(args.threads)
-        options = dict(args.env_option)
-        self.env = make_env(args.env, **options)
-        self.eval_env = make_env(args.env, **options)
+        self.env, self.eval_env = task_env(args), task_env(args)
         e = self.env
         self.learner = MASAC(e.obs_dims, e.act_dims, e.state_dim, hidden=args.hidden, lr=args.lr, gamma=args.gamma,
                              tau=args.tau, alpha0=args.alpha0, autotune=args.autotune, device=args.device,
@@ -208,7 +284,8 @@ class Run:
         self.finished = []  # per-agent returns of episodes finished since the last row
         self.last_eval = (None, None, None)
         self.losses, self.dropped, self.diagnostics = [], [], []
-        self.stop_requested = False
+        self.stop_requested = None  # the name of the signal that asked the loop to stop
+        self.saved_step = None
 
     # --- checkpoints ----------------------------------------------------------------------------
 
@@ -220,25 +297,45 @@ class Run:
         state = dict(step=self.step, episode=self.episode, episode_actions=self.episode_actions, buffer_file=buffer_file,
                      episode_return=self.episode_return, finished=self.finished, last_eval=self.last_eval,
                      losses=self.losses, dropped=self.dropped, diagnostics=self.diagnostics,
-                     learner=self.learner.checkpoint(),
-                     torch_rng=torch.get_rng_state(), buffer_added=self.buffer.n_added)
+                     learner=self.learner.checkpoint(), torch_rng=torch.get_rng_state(),
+                     cuda_rng=torch.cuda.get_rng_state_all() if self.on_cuda() else None,
+                     buffer_added=self.buffer.n_added)
         tmp = os.path.join(self.dir, "checkpoint.pt.tmp")
         torch.save(state, tmp)
         os.replace(tmp, os.path.join(self.dir, "checkpoint.pt"))
         for name in os.listdir(self.dir):
             if name.startswith("buffer-") and name != buffer_file:
                 os.remove(os.path.join(self.dir, name))
+        self.saved_step, self.saved_at = self.step, time.monotonic()
+
+    def on_cuda(self):
+        return torch.device(self.args.device).type == "cuda"
 
     def load(self):
-        state = torch.load(os.path.join(self.dir, "checkpoint.pt"), weights_only=False)
-        self.buffer = ReplayBuffer.load(os.path.join(self.dir, state["buffer_file"]))
+        """Continue from checkpoint.pt and the buffer file it names. A damaged or missing file
+        raises CheckpointError, saying which."""
+        where = os.path.join(self.dir, "checkpoint.pt")
+        try:
+            state = torch.load(where, weights_only=False)
+        except Exception as e:  # a truncated or foreign file fails in torch, zipfile or pickle
+            raise CheckpointError(f"{where} cannot be read ({first_line(e)})") from None
+        where = os.path.join(self.dir, state["buffer_file"])
+        if not os.path.isfile(where):
+            raise CheckpointError(f"{where}, which checkpoint.pt names, is missing")
+        try:
+            self.buffer = ReplayBuffer.load(where)
+        except Exception as e:  # truncated: BadZipFile, EOFError, KeyError, ValueError
+            raise CheckpointError(f"{where} cannot be read ({first_line(e)})") from None
         if self.buffer.n_added != state["buffer_added"]:
-            raise RuntimeError(f"{self.dir}: {state['buffer_file']} and checkpoint.pt are from different steps")
+            raise CheckpointError(f"{where} and checkpoint.pt are from different steps")
         self.learner.load_checkpoint(state["learner"])
         torch.set_rng_state(state["torch_rng"])
+        if state.get("cuda_rng") is not None and self.on_cuda():
+            torch.cuda.set_rng_state_all(state["cuda_rng"])
         for key in ("step", "episode", "episode_actions", "episode_return", "finished", "last_eval", "losses",
                     "dropped", "diagnostics"):
             setattr(self, key, state[key])
+        self.saved_step = self.step
 
     def start_episode(self):
         """Reset to this episode's seed and replay the actions it has taken so far (after a resume)."""
@@ -254,6 +351,7 @@ class Run:
         stop = min(args.steps, args.stop_at or args.steps)
         self.start_episode()
         clock, clock_step = time.perf_counter(), self.step
+        self.saved_at = time.monotonic()
         while self.step < stop and not self.stop_requested:
             # act with the current policy and store what it did, with the snapshot that did it;
             # before learning starts this is the initial actors (SPEC.md section 6)
@@ -280,11 +378,13 @@ class Run:
                 clock, clock_step = time.perf_counter(), self.step
                 if progress is not None:
                     progress.set_postfix_str(self.postfix(), refresh=False)
-            if self.step % args.checkpoint_every == 0:
+            # wall time decides too, so that a kill -9 loses at most --checkpoint-minutes of work
+            if (self.step % args.checkpoint_every == 0
+                    or time.monotonic() - self.saved_at >= 60 * args.checkpoint_minutes):
                 self.save()
             if progress is not None:
                 progress.update(1)
-        if self.step % args.checkpoint_every:
+        if self.saved_step != self.step:
             self.save()
 
     def learn(self):
@@ -355,15 +455,26 @@ class Run:
         return text
 
 
+class CheckpointError(Exception):
+    """A run folder's checkpoint or buffer file is missing or damaged."""
+
+
+def first_line(error):
+    text = str(error).strip().splitlines()
+    return f"{type(error).__name__}: {text[0]}" if text else type(error).__name__
+
+
 def truncate_csv(path, step):
-    """Drop progress rows after `step` (written after the checkpoint a resume starts from)."""
+    """Drop the rows after `step` (written after the checkpoint a resume starts from), and a last
+    line that a kill cut short: it has no newline, and its step may read as an earlier one."""
     if not os.path.exists(path):
         return
     with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    keep = [rows[0]] + [r for r in rows[1:] if int(r[0]) <= step]
+        lines = f.read().splitlines(keepends=True)
+    complete = [line for line in lines if line.endswith("\n")]
+    keep = complete[:1] + [line for line in complete[1:] if int(line.split(",", 1)[0]) <= step]
     with open(path, "w", newline="") as f:
-        csv.writer(f).writerows(keep)
+        f.writelines(keep)
 
 
 # --- grids ----------------------------------------------------------------------------------------
@@ -602,8 +713,12 @@ def strip_flags(argv, names):
 
 
 def checkpoint_step(run_dir):
-    path = os.path.join(run_dir, "checkpoint.pt")
-    return torch.load(path, weights_only=False)["step"] if os.path.isfile(path) else 0
+    """The step of run_dir's checkpoint: 0 without one, or with one that cannot be read (resuming
+    it then says what is wrong)."""
+    try:
+        return torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["step"]
+    except Exception:  # missing, truncated or foreign
+        return 0
 
 
 def find_run(args):
@@ -615,7 +730,11 @@ def find_run(args):
     for name in sorted(os.listdir(args.runs_dir)):
         path = os.path.join(args.runs_dir, name, "config.json")
         if name.startswith(prefix) and os.path.isfile(path):
-            saved = read_config(path)
+            try:
+                saved = read_config(path)
+            except (OSError, ValueError):
+                print(f"warning: {path} cannot be read; that folder is not reused", file=sys.stderr)
+                continue
             saved["env_option"] = [list(o) for o in saved["env_option"]]
             if same_experiment(saved, config):
                 return os.path.join(args.runs_dir, name)
@@ -629,7 +748,10 @@ LEGACY = {"refresh_every": 1}
 def read_config(path):
     """A run's config.json, with settings it predates filled in as they were then."""
     with open(path) as f:
-        return {**LEGACY, **json.load(f)}
+        config = json.load(f)
+    if not isinstance(config, dict):
+        raise ValueError(f"expected a JSON object of settings; got {type(config).__name__}")
+    return {**LEGACY, **config}
 
 
 def write_json(path, data):
@@ -647,7 +769,8 @@ def same_experiment(a, b):
 
 def single_run_config(args):
     """What config.json records: every setting of one run (not how it was launched)."""
-    config = {k: v for k, v in vars(args).items() if k not in ("resume", "stop_at", "progress", "seeds", "workers", "ray")}
+    launch = ("resume", "stop_at", "checkpoint_minutes", "progress", "seeds", "workers", "ray")
+    config = {k: v for k, v in vars(args).items() if k not in launch}
     config["env_option"] = [list(o) for o in config["env_option"]]
     return config
 
@@ -670,27 +793,70 @@ def run_grid(parser, args, argv):
             if existing and done >= job_args.steps:
                 print(f"skip {existing}: complete ({done} steps)", file=sys.stderr)
                 continue
-            jobs.append(["--resume", existing, "--steps", str(job_args.steps)] if existing else job)
+            jobs.append(["--resume", existing, "--steps", str(job_args.steps),
+                         "--checkpoint-minutes", str(job_args.checkpoint_minutes)] if existing else job)
     if args.workers * args.threads > (os.cpu_count() or 1):
         print(f"warning: {args.workers} workers x {args.threads} threads exceed the {os.cpu_count()} cores",
               file=sys.stderr)
     where = f"on Ray ({args.ray})" if args.ray else f"{args.workers} at a time"
     print(f"grid: {len(jobs)} run(s) to do, {where}", file=sys.stderr)
     commands = [[sys.executable, os.path.abspath(__file__), *job, "--no-progress"] for job in jobs]
+    stopped = False
     if args.ray:
         codes = run_on_ray(commands, args.ray, args.threads)
     elif args.workers > 1:
-        from concurrent.futures import ThreadPoolExecutor
-        with ThreadPoolExecutor(args.workers) as pool:
-            codes = list(pool.map(lambda c: subprocess.run(c).returncode, commands))
+        codes, stopped = run_processes(commands, args.workers)
     else:
+        codes = []
         for job in jobs:
-            main(job)
-        codes = [0] * len(jobs)
+            one = train_run(parser, parser.parse_args(job), job)
+            codes.append(0)
+            if one.stop_requested:
+                stopped = True
+                break
+    if stopped:
+        raise SystemExit("grid: stopped; every run it started has a checkpoint, and the same command "
+                         "finishes the grid")
     failed = [job for job, code in zip(jobs, codes) if code != 0]
     if failed:
         raise SystemExit(f"grid: {len(failed)} run(s) failed: {failed}")
-    return report(args.runs_dir, os.path.join(args.runs_dir, "report"))
+    out = report(args.runs_dir, os.path.join(args.runs_dir, "report"))
+    print(f"grid: report written to {out}", file=sys.stderr)
+    return out
+
+
+def run_processes(commands, workers):
+    """Each command as a child process, `workers` at a time; returns their exit codes and whether a
+    Ctrl-C or SIGTERM stopped the grid. A stop is passed on to the running children as SIGTERM
+    (each checkpoints and exits), and no further command starts."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+    live, lock, stop = set(), threading.Lock(), threading.Event()
+
+    def one(command):
+        with lock:
+            if stop.is_set():
+                return None
+            child = subprocess.Popen(command)
+            live.add(child)
+        code = child.wait()
+        with lock:
+            live.discard(child)
+        return code
+
+    def request_stop(signum, frame):
+        stop.set()
+        with lock:
+            for child in live:
+                child.terminate()
+    previous = {s: signal.signal(s, request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with ThreadPoolExecutor(workers) as pool:
+            codes = list(pool.map(one, commands))
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    return codes, stop.is_set()
 
 
 def run_on_ray(commands, address, threads):
@@ -724,38 +890,85 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if not args.resume and (len(args.replay) > 1 or args.seeds is not None):
         return run_grid(parser, args, argv)
-    args.replay = args.replay[0]
+    return train_run(parser, args, argv).dir
+
+
+def given_flags(parser, argv):
+    """The option strings (their long names) that argv sets explicitly."""
+    names = {o: a.option_strings[-1] if a.option_strings[-1].startswith("--") else o
+             for a in parser._actions for o in a.option_strings}
+    return sorted({names[t.split("=", 1)[0]] for t in argv if t.split("=", 1)[0] in names})
+
+
+def resumed_args(parser, args, argv):
+    """The settings of the run in --resume's folder (its config.json), with --steps and the other
+    RESUME_FLAGS from the command line. Every failure is one line and exit status 2."""
+    run_dir = args.resume
+    extra = [f for f in given_flags(parser, argv) if f not in RESUME_FLAGS + ("--resume", "--total-timesteps")]
+    if extra:
+        parser.error(f"--resume: {', '.join(extra)} would change the run, whose settings are in its config.json; "
+                     f"with --resume only {', '.join(RESUME_FLAGS)} may be given")
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.isfile(path):
+        parser.error(f"--resume {run_dir}: needs config.json there (a run folder)")
+    try:
+        saved = read_config(path)
+    except (OSError, ValueError) as e:
+        parser.error(f"--resume {run_dir}: config.json cannot be read ({first_line(e)})")
+    expected = single_run_config(build_parser().parse_args(["--steps", "1"]))
+    missing = sorted(set(expected) - set(saved))
+    if missing:
+        parser.error(f"--resume {run_dir}: config.json lacks settings {missing}; it is not a run's config")
+    saved["env_option"] = [tuple(o) for o in saved["env_option"]]
+    resumed = argparse.Namespace(**{**saved, "steps": args.steps or saved["steps"], "stop_at": args.stop_at,
+                                    "checkpoint_minutes": args.checkpoint_minutes, "progress": args.progress,
+                                    "resume": run_dir, "seeds": None, "workers": 1, "ray": None})
+    check_args(parser, resumed)  # a hand-edited config.json gets the same checks as the command line
+    return resumed, saved
+
+
+def train_run(parser, args, argv):
+    """One run, new or resumed, to its budget or a stop request; returns the Run."""
+    args.replay = args.replay[0] if isinstance(args.replay, list) else args.replay
     if args.resume:
+        args, saved = resumed_args(parser, args, argv)
         run_dir = args.resume
-        if not all(os.path.isfile(os.path.join(run_dir, f)) for f in ("config.json", "checkpoint.pt")):
-            parser.error(f"--resume {run_dir}: needs config.json and checkpoint.pt there")
-        saved = read_config(os.path.join(run_dir, "config.json"))
-        saved["env_option"] = [tuple(o) for o in saved["env_option"]]
-        args = argparse.Namespace(**{**saved, "steps": args.steps or saved["steps"], "stop_at": args.stop_at,
-                                     "progress": args.progress, "resume": run_dir, "seeds": None, "workers": 1,
-                                     "ray": None})
-        if args.steps != saved["steps"]:  # a longer (or shorter) budget: config.json says what the run is now
-            write_json(os.path.join(run_dir, "config.json"), {**saved, "steps": args.steps})
     else:
         check_args(parser, args)
         stamp = time.strftime("%Y%m%d-%H%M%S")
         run_dir = os.path.join(args.runs_dir, f"{args.env}__{args.replay}__{args.seed}__{stamp}")
+    try:  # everything that can refuse the settings comes before the run folder is made
+        run = Run(args, run_dir)
+    except (TypeError, ValueError, AssertionError) as e:
+        parser.error(str(e) if str(e).startswith("--") else f"cannot start the run with these settings: {first_line(e)}")
+    if not args.resume:
         os.makedirs(run_dir, exist_ok=False)
         write_json(os.path.join(run_dir, "config.json"), single_run_config(args))
-
-    run = Run(args, run_dir)
-    if args.resume:
-        run.load()
+    elif os.path.isfile(os.path.join(run_dir, "checkpoint.pt")):
+        try:
+            run.load()
+        except CheckpointError as e:
+            parser.error(f"--resume {run_dir}: {e}")
+        if args.steps < run.step:
+            parser.error(f"--resume {run_dir}: --steps {args.steps} is below the {run.step} steps the run has made")
         truncate_csv(os.path.join(run_dir, "progress.csv"), run.step)
         truncate_csv(os.path.join(run_dir, "timing.csv"), run.step)
+    else:  # stopped before its first checkpoint: the same run, from step 0
+        print(f"{run_dir} has no checkpoint: starting the run over there", file=sys.stderr)
+        for name in os.listdir(run_dir):
+            if name in ("progress.csv", "timing.csv", "checkpoint.pt.tmp") or name.startswith("buffer-"):
+                os.remove(os.path.join(run_dir, name))
+    if args.resume and args.steps != saved["steps"]:  # config.json says what the run is now
+        write_json(os.path.join(run_dir, "config.json"), {**saved, "steps": args.steps,
+                                                           "env_option": [list(o) for o in saved["env_option"]]})
     print(f"run folder: {run_dir} (step {run.step} of {args.steps})", file=sys.stderr)
 
-    # Ctrl-C asks the loop to stop after the current step, so nothing is left half-written;
-    # a second Ctrl-C interrupts at once.
+    # Ctrl-C or SIGTERM asks the loop to stop after the current step, with a checkpoint, so nothing
+    # is left half-written; a second Ctrl-C interrupts at once (a second SIGTERM changes nothing).
     def request_stop(signum, frame):
-        run.stop_requested = True
+        run.stop_requested = signal.Signals(signum).name
         signal.signal(signal.SIGINT, signal.default_int_handler)
-    previous = signal.signal(signal.SIGINT, request_stop)
+    previous = {s: signal.signal(s, request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
     progress = None
     if args.progress:
         from tqdm import tqdm
@@ -763,16 +976,19 @@ def main(argv=None):
     try:
         run.train(progress)
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
         if progress is not None:
             progress.close()
     if run.step < args.steps:
-        print(f"stopped at step {run.step}; continue with: python run.py --resume {run_dir}", file=sys.stderr)
+        why = f" ({run.stop_requested})" if run.stop_requested else ""
+        print(f"stopped at step {run.step}{why}, checkpoint written; continue with: "
+              f"python run.py --resume {run_dir}", file=sys.stderr)
     else:
         _, mean, total = run.last_eval
-        print(f"done: step {run.step}, last evaluation return {mean:.3f} per agent ({total:.3f} summed)",
-              file=sys.stderr)
-    return run_dir
+        print(f"done: {run_dir}: step {run.step}, last evaluation return {mean:.3f} per agent "
+              f"({total:.3f} summed)", file=sys.stderr)
+    return run
 
 
 if __name__ == "__main__":

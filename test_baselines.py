@@ -180,3 +180,19 @@ def test_per_weights_scale_every_agents_critic_loss():
     torch.manual_seed(7)
     doubled = b.update(batch, weights=np.full(16, 2.0, np.float32))
     np.testing.assert_allclose(doubled["critic_loss"], 2 * np.array(plain["critic_loss"]), rtol=1e-5)
+
+
+def test_refer_actor_kl_term_is_kl_of_behaviour_from_current_policy():
+    # beta = 0: agent i's actor loss is the batch mean of KL(mu_i || pi_i) alone, behaviour first
+    torch.manual_seed(8)
+    learner = MASAC(*TWO, hidden=8, correction="refer", refer_beta0=0.0)
+    batch = random_rows(*TWO, 32).sample(16)
+    current = learner.snapshots(batch.obs)
+    out = learner.update(batch)
+    for i, (old, new) in enumerate(zip(batch.psi, current)):
+        behaviour = Normal(torch.as_tensor(old["mean"]), torch.as_tensor(old["log_std"]).exp())
+        policy = Normal(torch.as_tensor(new["mean"]), torch.as_tensor(new["log_std"]).exp())
+        expected = kl_divergence(behaviour, policy).sum(-1).mean().item()
+        reversed_kl = kl_divergence(policy, behaviour).sum(-1).mean().item()
+        assert out["actor_loss"][i] == pytest.approx(expected, rel=1e-4)
+        assert abs(expected - reversed_kl) > 0.1 * expected  # the test can tell the two apart

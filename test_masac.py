@@ -177,3 +177,18 @@ def test_mask_removes_rows_from_every_loss(monkeypatch):
     np.testing.assert_allclose(full["critic_loss"], only["critic_loss"], rtol=1e-5)
     np.testing.assert_allclose(full["actor_loss"], only["actor_loss"], rtol=1e-5)
     assert math.isclose(sum(full["alpha"]), sum(only["alpha"]), rel_tol=1e-6)
+
+
+def test_log_std_is_clamped_to_the_spec_range():
+    # the actor's last layer set to constants: log_std outputs of -30, -10 (agent 0) and -3, 5 (agent 1)
+    learner = MASAC([4, 3], [2, 2], 5, hidden=8)
+    with torch.no_grad():
+        learner.actor.weights[-1].zero_()
+        learner.actor.biases[-1][:, 0, 2:] = torch.tensor([[-30.0, -10.0], [-3.0, 5.0]])
+    obs = [np.ones((3, 4), np.float32), np.ones((3, 3), np.float32)]
+    _, psi = learner.act(obs, deterministic=True)
+    expected = [[-20.0, -10.0], [-3.0, 2.0]]  # [-20, 2]
+    for i in range(2):
+        np.testing.assert_array_equal(psi[i]["log_std"], np.tile(expected[i], (3, 1)))
+        np.testing.assert_array_equal(learner.psi(i, obs[i])["log_std"], np.tile(expected[i], (3, 1)))
+        np.testing.assert_array_equal(learner.snapshots(obs)[i]["log_std"], np.tile(expected[i], (3, 1)))

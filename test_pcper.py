@@ -1,10 +1,12 @@
 """Property tests of pcper.py against the maths of the paper (Algorithm 1) and SPEC.md section 4."""
 
 import math
+import os
 
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
+from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, precondition, rule
 from hypothesis.extra import numpy as hnp
 
 import pcper
@@ -177,14 +179,13 @@ def test_fast_sampler_matches_sample_indices_distribution(strategy):
     td = rng.uniform(0.2, 3.0, n)  # priorities within 5x of each other: every cell gets draws
     buf = buffer_with(drift, td, strategy, zeta_target=0.04, min_window=0, clamp_zeta=False)
     if strategy == "per":
-        small = drift < 0.5  # the whole buffer is eligible: test the distribution on a subset of cells
-        draws = draw_many(buf, 60)
+        # the whole buffer is eligible: 50 cells of consecutive rows, of equal expected mass
+        draws = draw_many(buf, 400)
         probs = window_probs(buf)
-        assert np.isclose(probs.sum(), 1)
-        counts = np.bincount(draws, minlength=n)
-        expected = np.array([probs[~small].sum(), probs[small].sum()]) * len(draws)
-        stat = ((np.array([counts[~small].sum(), counts[small].sum()]) - expected) ** 2 / expected).sum()
-        assert stat < chi2_critical(1)
+        cell = np.minimum((np.cumsum(probs) * 50).astype(int), 49)
+        counts = np.bincount(cell[draws], minlength=50)
+        expected = np.bincount(cell, weights=probs, minlength=50) * len(draws)
+        assert ((counts - expected) ** 2 / expected).sum() < chi2_critical(49)
         return
     buf.rung = 1  # zeta = 0.12: the window is the rows with drift <= 0.12
     draws = draw_many(buf, 800)
@@ -232,19 +233,34 @@ def test_off_ladder_radius_uses_reference_path():
 def test_radius_controller_follows_median():
     buf = buffer_with(np.full(101, 0.1), np.ones(101), zeta_target=0.04)  # median 0.1 > 1.5 * 0.04
     assert buf.update_radius() == pytest.approx(0.12)
-    buf = buffer_with(np.full(101, 0.01), np.ones(101), zeta_target=0.04, clamp_zeta=False)
-    assert buf.update_radius() == pytest.approx(0.04 / 3)
     buf = buffer_with(np.full(101, 0.04), np.ones(101), zeta_target=0.04)
     assert buf.update_radius() == pytest.approx(0.04)
-    assert buf.stats()["median_drift"] == pytest.approx(0.04)
+    # skewed: median 0.001 < 0.5 target shrinks zeta, though the mean (about 0.5) is far above 1.5 target
+    skewed = np.where(np.arange(101) < 60, 0.001, 1.25)
+    buf = buffer_with(skewed, np.ones(101), zeta_target=0.04, clamp_zeta=False)
+    assert buf.update_radius() == pytest.approx(0.04 / 3)
+    assert buf.stats()["median_drift"] == pytest.approx(0.001)
+    # median 1.0 > 1.5 target grows zeta; the mean, 0.59, lies between 0.5 and 1.5 target
+    skewed = np.where(np.arange(101) < 60, 1.0, 0.001)
+    buf = buffer_with(skewed, np.ones(101), zeta_target=0.6, clamp_zeta=False)
+    assert buf.update_radius() == pytest.approx(0.6 * 3)
 
 
-def test_median_over_large_buffer_uses_subset():
-    rng = np.random.default_rng(5)
-    drift = rng.uniform(0, 1, 20_000)
-    buf = buffer_with(drift, np.ones(20_000), median_rows=1001)
-    buf.update_radius()
-    assert abs(buf.stats()["median_drift"] - 0.5) < 0.05
+def test_median_over_large_buffer_uses_systematic_subset():
+    # drift j^2 for row j: the median of any subset is one row's drift, a perfect square, while the
+    # whole buffer's median (the mean of its two middle rows) and any mean are not
+    n, median_rows = 3000, 101
+    buf = buffer_with(np.arange(n, dtype=np.float64) ** 2, np.ones(n), median_rows=median_rows)
+    stride = n // median_rows  # 29: rows offset, offset + 29, ... (103 of them, an odd count)
+    for _ in range(5):
+        buf.update_radius()
+        median = buf.stats()["median_drift"]
+        row = math.isqrt(int(median))
+        assert row * row == median, "not one row's drift: not the median of an odd subset"
+        offset = row - (103 // 2) * stride  # the subset's middle row is its 52nd
+        assert 0 <= offset < stride
+        assert median == np.median(buf.drift[offset:n:stride][:103])
+    assert median != np.median(buf.drift[:n])
 
 
 def test_clamp_keeps_zeta_where_it_changes_the_window():
@@ -339,6 +355,17 @@ def test_strict_window_flags_rows_that_drifted_out():
     ok = buf.consistent(batch.idx, [dict(mu=fresh[:, None])])
     np.testing.assert_array_equal(ok, fresh <= buf.zeta_eff)
     np.testing.assert_allclose(buf.drift[batch.idx], fresh)  # the cache is refreshed
+
+
+def test_strict_window_judges_by_the_widened_radius():
+    drift = np.arange(1, 41) / 100.0  # 0.01 .. 0.40
+    buf = buffer_with(drift, np.ones(40), zeta_target=0.04, min_window=20, clamp_zeta=False)
+    buf.rung = -3  # zeta = 0.0015: no row inside; min_window widens it to hold 20 rows
+    batch = buf.sample(16)
+    assert buf.zeta_eff > 0.2 > buf.zeta
+    fresh = np.full(16, 0.1, np.float32)  # above zeta, below zeta_eff
+    assert buf.consistent(batch.idx, [dict(mu=fresh[:, None])]).all()
+    assert not buf.consistent(batch.idx, [dict(mu=np.full((16, 1), 1.0, np.float32))]).any()
 
 
 def test_refresh_drift_round_robin_and_all():
@@ -436,6 +463,48 @@ def test_checkpoint_round_trip_continues_exactly(tmp_path):
     assert not (tmp_path / "buf.npz.tmp").exists()
 
 
+def test_checkpoint_size_follows_rows_stored_not_capacity(tmp_path):
+    small = ReplayBuffer([4, 2], [2, 1], 5, capacity=200, strategy="pcper", beta0=0.4, seed=7)
+    huge = ReplayBuffer([4, 2], [2, 1], 5, capacity=5_000_000, strategy="pcper", beta0=0.4, seed=7)
+    data = transitions(150, rng=np.random.default_rng(12))
+    for buf in (small, huge):
+        buf.add(**data)
+        buf.update(np.arange(150), td_error=np.linspace(0, 2, 150))
+        buf.save(tmp_path / f"{buf.capacity}.npz")
+    sizes = [os.path.getsize(tmp_path / f"{c}.npz") for c in (200, 5_000_000)]
+    assert sizes[1] < 1.2 * sizes[0] < 100_000  # the capacity's 48 MB of block sums are not written
+    loaded = ReplayBuffer.load(tmp_path / "5000000.npz")
+    for a, b in ((huge._bucket_mass, loaded._bucket_mass), (huge._block_min, loaded._block_min),
+                 *zip(huge._mass, loaded._mass)):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(huge.sample(64).idx, loaded.sample(64).idx)
+
+
+def test_len_is_rows_stored():
+    buf = ReplayBuffer([4, 2], [2, 1], 5, capacity=10, seed=0)
+    assert len(buf) == 0
+    buf.add(**transitions(7))
+    assert len(buf) == 7
+    buf.add(**transitions(7))
+    assert len(buf) == 10
+
+
+def test_priority_beyond_float32_is_rejected_and_nothing_written():
+    buf = buffer_with(np.zeros(10), np.ones(10), alpha=4.0)
+    before = buf.priority.copy()
+    with pytest.raises(ValueError, match="beyond float32"):
+        buf.update(np.arange(3), td_error=np.array([1.0, 1e12, 2.0]))
+    np.testing.assert_array_equal(buf.priority, before)
+
+
+def test_fast_sampler_with_no_positive_priority_raises_like_the_reference():
+    buf = buffer_with(np.zeros(10), np.ones(10), strategy="per")
+    buf.priority[:] = 0.0  # what an underflowing priority would leave: no mass anywhere
+    buf._mass[-1][:] = 0.0
+    with pytest.raises(ValueError, match="no row with positive priority"):
+        buf.sample(4)
+
+
 def test_per_weights_match_formula_on_window():
     rng = np.random.default_rng(14)
     drift = np.where(np.arange(300) < 150, 0.01, 2.0)
@@ -494,6 +563,7 @@ def test_memory_stays_near_payload():
     (dict(refresh_rows="some"), "refresh_rows"),
     (dict(refresh_every=0), "refresh_every"),
     (dict(min_window=-1), "min_window"),
+    (dict(alpha=8.0), "below float32's smallest normal"),  # eps**alpha = 1e-48: zero TD error, zero priority
 ])
 def test_bad_constructor_arguments(kwargs, match):
     args = dict(obs_dims=[4, 2], act_dims=[2, 1], state_dim=5, capacity=10) | kwargs
@@ -581,3 +651,84 @@ def test_module_imports_only_numpy_and_stdlib():
     names = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
     names |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
     assert names - {"numpy"} <= set(sys.stdlib_module_names), names
+
+
+# --- every cached sum against a brute-force recount, under random operations ----------------------
+
+class BufferMachine(RuleBasedStateMachine):
+    """add (with ring wrap-around), update, refresh_drift, update_radius and sample in any order; after
+    each, every sum the sampler keeps is recomputed from the stored drift and priority."""
+
+    CAPACITY = 150  # five blocks, the last one partial
+
+    @initialize(strategy=st.sampled_from(["pcper", "pc", "per", "uniform"]), per_weights=st.booleans(),
+                seed=st.integers(0, 2 ** 16))
+    def start(self, strategy, per_weights, seed):
+        self.rng = np.random.default_rng(seed)
+        self.buf = ReplayBuffer([3], [1], 2, self.CAPACITY, kind="deterministic", strategy=strategy,
+                                beta0=0.4 if per_weights else None, min_window=8, refresh_rows=20,
+                                refresh_every=1, median_rows=31, seed=seed)
+
+    @rule(n=st.integers(1, 70))
+    def add(self, n):
+        self.buf.add(**transitions(n, (3,), (1,), 2, rng=self.rng, kind="deterministic"))
+
+    @precondition(lambda self: self.buf.size > 0)
+    @rule(k=st.integers(1, 40), scale=st.sampled_from([0.0, 1e-3, 0.05, 1.0, 30.0]))
+    def update(self, k, scale):
+        idx = self.rng.integers(0, self.buf.size, k)  # duplicates included
+        old = self.buf.record[idx, self.buf._field["mu"]]
+        self.buf.update(idx, td_error=self.rng.exponential(1.0, k) * scale,
+                        psi_new=[dict(mu=old + self.rng.normal(0, scale + 1e-9, (k, 1)))])
+
+    @precondition(lambda self: self.buf.size > 0)
+    @rule(scale=st.sampled_from([0.0, 0.01, 0.3, 5.0]))
+    def refresh_drift(self, scale):
+        self.buf.refresh_drift(lambda agent, obs: dict(mu=scale * obs[:, :1]))
+
+    @rule()
+    def update_radius(self):
+        self.buf.update_radius()
+
+    @precondition(lambda self: self.buf.size >= 8)
+    @rule(k=st.integers(1, 8))
+    def sample(self, k):
+        batch = self.buf.sample(k)
+        if self.buf.windowed:  # every draw is inside the window the sample used
+            assert consistency_window(self.buf.drift[batch.idx], self.buf.zeta_eff).all()
+
+    @invariant()
+    def sums_match_brute_force(self):
+        buf = self.buf
+        n, cap = buf.size, buf.capacity
+        drift, priority = buf.drift[:n].astype(np.float64), buf.priority[:n].astype(np.float64)
+        expected_bucket = np.searchsorted(buf.ladder, buf.drift[:n]) if buf.windowed else np.zeros(n, int)
+        np.testing.assert_array_equal(buf.bucket[:n], expected_bucket)
+        assert (buf.bucket[n:] == buf._empty).all() and (buf.priority[n:] == 0).all()
+        assert len(buf) == n
+        np.testing.assert_array_equal(buf._count, np.bincount(buf.bucket[:cap], minlength=buf._empty + 1))
+        rows = np.arange(n)
+        mass = np.zeros_like(buf._bucket_mass)
+        np.add.at(mass, (rows // pcper.FAN, expected_bucket), priority)
+        np.testing.assert_allclose(buf._bucket_mass, mass, rtol=1e-9, atol=1e-9)
+        inside = expected_bucket <= buf._window_level
+        window_mass = np.zeros_like(buf._mass[0])
+        np.add.at(window_mass, rows[inside] // pcper.FAN, priority[inside])
+        np.testing.assert_allclose(buf._mass[0], window_mass, rtol=1e-9, atol=1e-9)
+        for below, above in zip(buf._mass, buf._mass[1:]):
+            np.testing.assert_allclose(above[:len(below) // pcper.FAN], below.reshape(-1, pcper.FAN).sum(1), rtol=1e-9)
+        if buf._block_min is not None:
+            block_min = np.full_like(buf._block_min, np.inf)
+            np.minimum.at(block_min, (expected_bucket, rows // pcper.FAN), priority)
+            e = buf._empty  # the unstored rows' bucket is never in a window: its minimum is not read
+            np.testing.assert_array_equal(buf._block_min[:e], block_min[:e])
+            np.testing.assert_array_equal(buf._bucket_min[:e], block_min[:e].min(axis=1))
+        if buf.windowed and n:
+            s = buf.stats()
+            assert s["window_size"] == consistency_window(drift, s["zeta_eff"]).sum()
+            assert s["zeta"] == buf.ladder[buf.rung + buf._R] or not buf.clamp_zeta
+
+
+BufferMachine.TestCase.settings = settings(max_examples=40, stateful_step_count=30, deadline=None,
+                                           derandomize=True)
+test_buffer_sums_under_random_operations = BufferMachine.TestCase

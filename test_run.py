@@ -1,6 +1,7 @@
 """run.py end to end: smoke runs on every task and strategy, reproducibility, resume, Ctrl-C, bad flags."""
 
 import csv
+import json
 import os
 import signal
 import subprocess
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 
 import envs
+import pcper
 import run
 
 TINY = ("--learning-starts 40 --hidden 16 --batch-size 16 --buffer-size 2000 --eval-every 100 "
@@ -40,7 +42,7 @@ def test_smoke_every_task_and_strategy(tmp_path, env, replay):
     if replay in ("pc", "pcper"):
         assert 0 < float(last["window_frac"]) <= 1 and float(last["zeta"]) > 0
     if replay == "is":
-        assert float(last["is_weight_mean"]) == pytest.approx(1.0) and float(last["is_ess"]) > 0
+        assert 0 < float(last["is_ess"]) <= 16 and float(last["is_weight_max"]) >= 1  # batch 16, mean 1
     if replay == "refer":
         assert 1 < float(last["refer_c_max"]) <= 5 and 0 <= float(last["refer_far_0"]) <= 1
         assert 0 < float(last["refer_beta_0"]) < 1
@@ -110,10 +112,44 @@ def test_ctrl_c_leaves_loadable_checkpoint_and_readable_csv(tmp_path):
     assert len(rows(run_dir)) > len(stopped)
 
 
-def test_strict_window_logs_dropped_fraction(tmp_path):
-    run_dir = train(tmp_path, "--steps", "100", "--strict-window")
-    dropped = float(rows(run_dir)[-1]["strict_dropped"])
-    assert 0 <= dropped <= 1
+def make_run(tmp_path, *flags):
+    """A run.Run built as run.py builds one, trained for its --steps."""
+    parser = run.build_parser()
+    args = parser.parse_args([*TINY, "--runs-dir", str(tmp_path), *flags])
+    args.replay = args.replay[0]
+    run.check_args(parser, args)
+    r = run.Run(args, str(tmp_path))
+    r.train()
+    return r
+
+
+def test_strict_window_drops_exactly_the_rows_whose_fresh_drift_leaves_the_window(tmp_path, monkeypatch):
+    r = make_run(tmp_path, "--steps", "100", "--strict-window", "--min-window", "0", "--no-clamp")
+    buf, n = r.buffer, r.buffer.size
+    # every cached drift 0, as for rows never refreshed: the window holds every row, and the strict
+    # form must judge them by their drift now, which is about half the time above zeta
+    stored = [{k: buf.record[:n, buf._agent_slices[k][i]] for k in ("mean", "log_std")} for i in range(3)]
+    buf.update(np.arange(n), psi_new=stored)
+    now = pcper.policy_drift(stored, r.learner.snapshots([buf.record[:n, sl] for sl in buf._agent_slices["obs"]]),
+                             "gaussian")
+    buf.rung = buf._rung_at_least(float(np.median(now))) + 1  # learn()'s controller step takes one rung off
+    seen = {}
+    update = r.learner.update
+
+    def spy(batch, **kw):  # the batch's drift against the policy the update starts from
+        seen.update(batch=batch, fresh=pcper.policy_drift(batch.psi, r.learner.snapshots(batch.obs), "gaussian"), **kw)
+        return update(batch, **kw)
+    monkeypatch.setattr(r.learner, "update", spy)
+    cached = buf.drift.copy()
+    r.dropped = []
+    r.learn()
+    batch, fresh = seen["batch"], seen["fresh"]
+    expected = fresh <= buf.zeta_eff
+    assert 0 < expected.sum() < len(expected), "test design: the batch should straddle the window's edge"
+    np.testing.assert_array_equal(seen["mask"], expected)
+    assert r.dropped == [pytest.approx(1 - expected.mean())]
+    np.testing.assert_allclose(buf.drift[batch.idx], fresh, rtol=1e-5)  # the batch's cache is refreshed
+    assert not np.array_equal(cached[batch.idx], buf.drift[batch.idx])
 
 
 @pytest.mark.parametrize("replay, refreshes", [("uniform", False), ("per", False), ("is", False),
@@ -134,7 +170,7 @@ def test_drift_is_refreshed_only_where_the_window_reads_it(tmp_path, monkeypatch
     (["--steps", "-5"], "argument --steps"),
     (["--env-option", "N4"], "expected KEY=VALUE"),
     (["--env-option", "n_walkers=4"], "not known for --env spread"),
-    (["--resume", "/nonexistent/run"], "needs config.json and checkpoint.pt"),
+    (["--resume", "/nonexistent/run"], "needs config.json there"),
 ])
 def test_bad_flags_give_one_line_and_status_2(flags, message):
     proc = subprocess.run([sys.executable, os.path.join(HERE, "run.py"), *flags], cwd=HERE,
@@ -142,3 +178,187 @@ def test_bad_flags_give_one_line_and_status_2(flags, message):
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0] and "Traceback" not in proc.stderr
+
+
+# --- no lost work: SIGTERM, kill -9 and a folder without a checkpoint all resume exactly ------------
+
+LONG = ["--steps", "2000", "--seed", "5"]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    """progress.csv of the run that the interrupted ones below must reproduce, byte for byte."""
+    run_dir = train(tmp_path_factory.mktemp("full"), *LONG)
+    return open(os.path.join(run_dir, "progress.csv"), "rb").read()
+
+
+def start_child(tmp_path, *flags):
+    cmd = [sys.executable, os.path.join(HERE, "run.py"), *TINY, "--runs-dir", str(tmp_path), *LONG, *flags]
+    return subprocess.Popen(cmd, cwd=HERE, stderr=subprocess.PIPE, text=True)
+
+
+def wait_for(tmp_path, pattern, timeout=120):
+    deadline = time.time() + timeout
+    while time.time() < deadline and not list(tmp_path.glob(pattern)):
+        time.sleep(0.05)
+    (found,) = tmp_path.glob(pattern)
+    return found.parent
+
+
+def test_sigterm_stops_with_checkpoint_and_resumes_exactly(tmp_path, uninterrupted):
+    child = start_child(tmp_path)
+    run_dir = wait_for(tmp_path, "*/progress.csv")
+    child.send_signal(signal.SIGTERM)
+    _, err = child.communicate(timeout=120)
+    assert child.returncode == 0, err
+    assert "(SIGTERM)" in err and f"--resume {run_dir}" in err and "Traceback" not in err
+    stopped = torch_step(run_dir)
+    assert 0 < stopped < 2000 and stopped % 100, "test design: SIGTERM should land between checkpoints"
+    run.main(["--resume", str(run_dir), "--no-progress"])
+    assert open(os.path.join(run_dir, "progress.csv"), "rb").read() == uninterrupted
+
+
+def test_kill_9_loses_at_most_the_checkpoint_interval_and_resumes_exactly(tmp_path, uninterrupted):
+    # only wall-time checkpoints (every 0.1 s), so the one kill -9 finds is one of them
+    child = start_child(tmp_path, "--checkpoint-every", "100000", "--checkpoint-minutes", "0.0017")
+    run_dir = wait_for(tmp_path, "*/checkpoint.pt")
+    time.sleep(0.5)
+    child.kill()
+    child.communicate(timeout=60)
+    assert torch_step(run_dir) > 0
+    run.main(["--resume", str(run_dir), "--no-progress"])
+    assert open(os.path.join(run_dir, "progress.csv"), "rb").read() == uninterrupted
+
+
+def test_folder_without_checkpoint_starts_over_there(tmp_path, uninterrupted, capsys):
+    run_dir = train(tmp_path, *LONG, "--stop-at", "130")  # then lose the checkpoint: killed before it
+    for name in os.listdir(run_dir):
+        if name == "checkpoint.pt" or name.startswith("buffer-"):
+            os.remove(os.path.join(run_dir, name))
+    assert os.path.exists(os.path.join(run_dir, "progress.csv"))
+    run.main(["--resume", run_dir, "--no-progress"])
+    assert "has no checkpoint: starting the run over there" in capsys.readouterr().err
+    assert open(os.path.join(run_dir, "progress.csv"), "rb").read() == uninterrupted
+
+
+def torch_step(run_dir):
+    return run.checkpoint_step(str(run_dir))
+
+
+def test_a_line_cut_short_by_a_kill_is_dropped_on_resume(tmp_path):
+    path = tmp_path / "progress.csv"
+    path.write_bytes(b"step,x\r\n50,1\r\n100,2\r\n1")  # "1" is the start of "150,3": it must not read as step 1
+    run.truncate_csv(str(path), 100)
+    assert path.read_bytes() == b"step,x\r\n50,1\r\n100,2\r\n"
+
+
+def test_checkpoint_after_minutes_of_wall_time(tmp_path, monkeypatch):
+    clock = iter(range(0, 10 ** 6, 61))  # every call to the clock: a minute and a second later
+    monkeypatch.setattr(run.time, "monotonic", lambda: next(clock))
+    saves = []
+    save = run.Run.save
+    monkeypatch.setattr(run.Run, "save", lambda self: saves.append(self.step) or save(self))
+    make_run(tmp_path, "--steps", "90", "--checkpoint-every", "100000", "--checkpoint-minutes", "2")
+    assert saves == list(range(2, 91, 2))  # a save each 2 minutes (two steps), the last at the end
+
+
+# --- bad input: one line, exit status 2, and no run folder ----------------------------------------
+
+def fails(capsys, argv):
+    with pytest.raises(SystemExit) as stop:
+        run.main(argv)
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    return err
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--device", "gpu"], "--device must be cpu, cuda or cuda:N; got 'gpu'"),
+    (["--device", "quantum"], "--device must be cpu, cuda or cuda:N"),
+    (["--env-option", "N=abc"], "--env-option N=abc: must be int"),
+    (["--env-option", "N=0"], "--env-option N=0: must be >= 1"),
+    (["--env-option", "local_ratio=2"], "must be in [0, 1]"),
+    (["--learning-starts", "5", "--batch-size", "16"], "--learning-starts 5 is below --batch-size 16"),
+    (["--gamma", "2"], "--gamma must be in (0, 1]"),
+    (["--tau", "1.5"], "--tau must be in (0, 1]"),
+    (["--min-window", "1000", "--buffer-size", "500"], "--min-window 1000 is larger than --buffer-size 500"),
+    (["--steps", "100", "--learning-starts", "500"], "--steps 100 is not above --learning-starts 500"),
+    (["--per-alpha", "8"], "underflow float32"),
+])
+def test_bad_settings_leave_no_run_folder(tmp_path, capsys, flags, message):
+    err = fails(capsys, ["--runs-dir", str(tmp_path / "runs"), "--no-progress", *flags])
+    assert message in err
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    return train(tmp_path_factory.mktemp("finished"), "--steps", "120")
+
+
+@pytest.mark.parametrize("damage, flags, message", [
+    ("config", [], "config.json cannot be read (JSONDecodeError"),
+    ("config-list", [], "config.json cannot be read (ValueError: expected a JSON object"),
+    ("checkpoint", [], "checkpoint.pt cannot be read"),
+    ("buffer", [], "buffer-120.npz cannot be read"),
+    ("no-buffer", [], "buffer-120.npz, which checkpoint.pt names, is missing"),
+    (None, ["--steps", "100"], "--steps 100 is below the 120 steps the run has made"),
+    (None, ["--replay", "uniform", "--seed", "9"], "--resume: --replay, --seed would change the run"),
+    ("config-keys", [], "config.json lacks settings ['batch_size']"),
+])
+def test_bad_resume_is_one_line_and_changes_nothing(tmp_path, capsys, finished, damage, flags, message):
+    import shutil
+    run_dir = tmp_path / "run"
+    shutil.copytree(finished, run_dir)
+    if damage == "config":
+        (run_dir / "config.json").write_text("{ not json")
+    elif damage == "config-list":
+        (run_dir / "config.json").write_text("[1, 2]")
+    elif damage == "config-keys":
+        config = json.loads((run_dir / "config.json").read_text())
+        del config["batch_size"]
+        (run_dir / "config.json").write_text(json.dumps(config))
+    elif damage == "checkpoint":
+        data = (run_dir / "checkpoint.pt").read_bytes()
+        (run_dir / "checkpoint.pt").write_bytes(data[:len(data) // 2])
+    elif damage == "buffer":
+        data = (run_dir / "buffer-120.npz").read_bytes()
+        (run_dir / "buffer-120.npz").write_bytes(data[:len(data) // 2])
+    elif damage == "no-buffer":
+        os.remove(run_dir / "buffer-120.npz")
+    before = {p.name: p.read_bytes() for p in run_dir.iterdir()}
+    assert message in fails(capsys, ["--resume", str(run_dir), "--no-progress", *flags])
+    assert {p.name: p.read_bytes() for p in run_dir.iterdir()} == before
+
+
+def test_help_shows_each_default_once_and_the_report_command():
+    text = run.build_parser().format_help()
+    assert "(default: True)" not in text and "(default: False)" not in text and "(default: None)" not in text
+    steps = text[text.index("  --steps STEPS"):text.index("  --seed SEED")]
+    assert steps.count("default") == 1
+    assert "(default: 128)" in text  # --batch-size
+    assert "run.py report RUNS_DIR" in text
+
+
+def test_grid_names_each_finished_run_and_its_report(tmp_path, capsys):
+    out = run.main([*TINY, "--runs-dir", str(tmp_path), "--steps", "60", "--replay", "uniform", "--seeds", "2"])
+    err = capsys.readouterr().err
+    for seed in (0, 1):
+        (run_dir,) = tmp_path.glob(f"spread__uniform__{seed}__*")
+        assert f"done: {run_dir}: step 60" in err
+    assert f"grid: report written to {out}" in err and os.path.isfile(os.path.join(out, "table.md"))
+
+
+def test_sigterm_to_a_grid_stops_every_worker_with_a_checkpoint(tmp_path):
+    cmd = [sys.executable, os.path.join(HERE, "run.py"), *TINY, "--runs-dir", str(tmp_path), "--steps", "100000",
+           "--replay", "uniform,per,pc", "--workers", "2"]
+    grid = subprocess.Popen(cmd, cwd=HERE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list(tmp_path.glob("*/progress.csv"))) < 2:
+        time.sleep(0.1)
+    grid.send_signal(signal.SIGTERM)
+    _, err = grid.communicate(timeout=120)
+    assert grid.returncode == 1 and "grid: stopped" in err and "Traceback" not in err, err
+    folders = list(tmp_path.glob("spread__*"))
+    assert len(folders) == 2  # the third run never started
+    assert all(0 < run.checkpoint_step(str(f)) < 100000 for f in folders)
