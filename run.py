@@ -894,8 +894,8 @@ def main(argv=None):
 
 
 def given_flags(parser, argv):
-    """The option strings (their long names) that argv sets explicitly."""
-    names = {o: a.option_strings[-1] if a.option_strings[-1].startswith("--") else o
+    """The flags (each by its first long name) that argv sets explicitly."""
+    names = {o: next(n for n in a.option_strings if n.startswith("--"))
              for a in parser._actions for o in a.option_strings}
     return sorted({names[t.split("=", 1)[0]] for t in argv if t.split("=", 1)[0] in names})
 
@@ -904,7 +904,7 @@ def resumed_args(parser, args, argv):
     """The settings of the run in --resume's folder (its config.json), with --steps and the other
     RESUME_FLAGS from the command line. Every failure is one line and exit status 2."""
     run_dir = args.resume
-    extra = [f for f in given_flags(parser, argv) if f not in RESUME_FLAGS + ("--resume", "--total-timesteps")]
+    extra = [f for f in given_flags(parser, argv) if f not in RESUME_FLAGS + ("--resume",)]
     if extra:
         parser.error(f"--resume: {', '.join(extra)} would change the run, whose settings are in its config.json; "
                      f"with --resume only {', '.join(RESUME_FLAGS)} may be given")
