@@ -1,4 +1,4 @@
-"""The paper's five tasks behind one small interface (SPEC.md section 7).
+"""The paper's five tasks behind one small interface.
 
     env = make_env("spread", seed=0)
     obs, state = env.reset(seed=0)                        # per-agent list of (obs_dim_i,), (state_dim,)

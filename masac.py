@@ -1,4 +1,4 @@
-"""Compact MASAC (SPEC.md section 6): CTDE with tanh-Gaussian actors on each agent's observation,
+"""Compact MASAC: CTDE with tanh-Gaussian actors on each agent's observation,
 per-agent twin centralized critics on the global state and the joint action, Polyak target critics,
 and per-agent automatic entropy tuning.
 
@@ -25,7 +25,7 @@ LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
 
 def is_weights(log_ratio, keep, clip=None, normalize=True):
-    """Multi-agent importance weights (Foerster et al. 2017, SPEC.md section 5), detached.
+    """Multi-agent importance weights (Foerster et al. 2017), detached.
 
     log_ratio (n, B): log pi_j(u_j | o_j) - log mu_j(u_j | o_j) per agent j and row; keep (B,) rows
     in use. Agent i's weight is exp(clip(sum over j != i, -7, 7)): never its own ratio. Optionally
@@ -74,7 +74,7 @@ class StackedMLP(nn.Module):
         return x
 
 
-CORRECTIONS = ("none", "is", "refer")  # the loss side of the replay strategies (SPEC.md section 5)
+CORRECTIONS = ("none", "is", "refer")  # the loss side of the replay strategies
 
 
 def gaussian_log_prob(u, mean, log_std, mask):
@@ -103,7 +103,7 @@ def gaussian_kl(mean_old, log_std_old, mean_new, log_std_new, mask):
 
 
 class MASAC(nn.Module):
-    """MASAC for N agents. Defaults are the paper's settings (SPEC.md section 6)."""
+    """MASAC for N agents. Defaults are the paper's settings (README, "Departures" for the rest)."""
 
     def __init__(self, obs_dims, act_dims, state_dim, hidden=256, lr=1e-3, gamma=0.99, tau=0.005,
                  alpha0=1.0, autotune=True, device="cpu", correction="none", is_clip=None, is_normalize=True,
@@ -112,7 +112,7 @@ class MASAC(nn.Module):
         sampling: critic i weighted by the other agents' likelihood ratios, clipped in log space
         to [-7, 7], truncated at is_clip if given, self-normalised over the batch unless
         is_normalize is False) or "refer" (multi-agent ReF-ER with the constants C, A, D, eta and
-        beta0 of SPEC.md section 5)."""
+        beta0 of the README's ReF-ER section)."""
         super().__init__()
         if correction not in CORRECTIONS:
             raise ValueError(f"correction must be one of {list(CORRECTIONS)}; got {correction!r}")
@@ -203,21 +203,6 @@ class MASAC(nn.Module):
         mean, log_std = self.policy(self._stack(list(obs), max(self.obs_dims)))
         return [dict(mean=m, log_std=s) for m, s in zip(self._unstack(mean), self._unstack(log_std))]
 
-    @torch.no_grad()
-    def psi(self, agent, obs):
-        """The current snapshot of one agent's policy on obs (m, o_agent): dict(mean, log_std)."""
-        x = torch.zeros(1, len(obs), max(self.obs_dims), device=self.device)
-        x[0, :, :obs.shape[1]] = torch.as_tensor(obs, device=self.device)
-        h = x
-        for layer, (w, b) in enumerate(zip(self.actor.weights, self.actor.biases)):
-            h = torch.baddbmm(b[agent:agent + 1], h, w[agent:agent + 1])
-            if layer < len(self.actor.weights) - 1:
-                h = F.relu(h)
-        mean, log_std = h.chunk(2, dim=-1)
-        d = self.act_dims[agent]
-        return dict(mean=mean[0, :, :d].cpu().numpy(),
-                    log_std=log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)[0, :, :d].cpu().numpy())
-
     # --- learning -----------------------------------------------------------------------------
 
     def q_values(self, critic, state, joint):
@@ -228,103 +213,134 @@ class MASAC(nn.Module):
         return critic(x if x.shape[0] == 1 else x.repeat(2, 1, 1))[..., 0].view(2, self.n, -1)
 
     def update(self, batch, weights=None, mask=None, far_fraction=None):
-        """One gradient step for every agent on a Batch from pcper.ReplayBuffer.
+        """One gradient step for every agent on a Batch from pcper.ReplayBuffer: critic, actor,
+        entropy coefficient, Polyak targets, in that order.
 
         weights (B,): per-row critic-loss weights (PER importance weights); mask (B,) bool: rows to
         learn from at all (the strict zeta-consistent window); both default to all ones.
         far_fraction (N,): ReF-ER's far-policy fraction over the buffer (default: this batch's).
         Returns a dict: losses and alpha per agent, td_error (B,) = mean over agents and twins of
-        |y_i - Q_i^k| (SPEC.md section 4), psi_new (per-agent dicts of mean, log_std), and the
-        correction's diagnostics (IS weights; ReF-ER's far flags (B, N), beta and c_max).
+        |y_i - Q_i^k|, psi_new (per-agent dicts of mean, log_std), and the correction's
+        diagnostics (IS weights; ReF-ER's far flags (B, N), beta and c_max).
         """
-        dev, n = self.device, self.n
-        o_max, a_max = max(self.obs_dims), max(self.act_dims)
-        obs, next_obs = self._stack(batch.obs, o_max), self._stack(batch.next_obs, o_max)
-        state = torch.as_tensor(batch.state, device=dev)
-        next_state = torch.as_tensor(batch.next_state, device=dev)
-        joint = torch.as_tensor(np.concatenate(batch.act, axis=1), device=dev)
-        rew = torch.as_tensor(batch.rew, device=dev).T  # (n, B)
+        b = self._tensors(batch, weights, mask)
+        # the current policy on the batch, with gradient: the critic step leaves the actors as they
+        # are, so the actor step reuses this pass
+        mean, log_std = self.policy(b["obs"])
+        out = {}
+        critic_w, near, old = self._correction(b, mean, log_std, out)
+        td = self._critic_step(b, critic_w, out)
+        logp = self._actor_step(b, mean, log_std, near, old, out)
+        if self.autotune:
+            self._alpha_step(logp, b)
+        self._polyak()
+        if self.correction == "refer":
+            self._refer_beta_step(near, far_fraction, out)
+        self.n_updates += 1
+        out.update(alpha=self.log_alpha.exp().tolist(), td_error=td,
+                   psi_new=[dict(mean=m, log_std=s) for m, s in zip(self._unstack(mean), self._unstack(log_std))])
+        return out
+
+    def _tensors(self, batch, weights, mask):
+        """The batch as (n, B, ...) tensors on the device, with the rows kept and their weights."""
+        dev, o_max = self.device, max(self.obs_dims)
         done = torch.as_tensor(batch.terminated, device=dev)
         keep = torch.ones(len(done), device=dev) if mask is None else torch.as_tensor(mask, device=dev).float()
-        w = keep if weights is None else keep * torch.as_tensor(weights, device=dev)
-        rows = keep.sum().clamp(min=1.0)
-        alpha = self.log_alpha.exp().detach()
-        # the current policy on the batch, with gradient: the critic step leaves the actors as
-        # they are, so the actor loss below reuses this pass
-        mean, log_std = self.policy(obs)
-        out = {}
+        return dict(obs=self._stack(batch.obs, o_max), next_obs=self._stack(batch.next_obs, o_max),
+                    state=torch.as_tensor(batch.state, device=dev),
+                    next_state=torch.as_tensor(batch.next_state, device=dev),
+                    joint=torch.as_tensor(np.concatenate(batch.act, axis=1), device=dev),
+                    rew=torch.as_tensor(batch.rew, device=dev).T, done=done, keep=keep,
+                    w=keep if weights is None else keep * torch.as_tensor(weights, device=dev),
+                    rows=keep.sum().clamp(min=1.0), psi=batch.psi)
 
-        critic_w = w.expand(n, -1)  # (n, B): agent i's per-row critic weights
-        if self.correction != "none":
-            old = {k: self._stack([p[k] for p in batch.psi], a_max) for k in ("u", "mean", "log_std")}
-            log_ratio = (gaussian_log_prob(old["u"], mean.detach(), log_std.detach(), self.act_mask)
-                         - gaussian_log_prob(old["u"], old["mean"], old["log_std"], self.act_mask))  # (n, B)
+    def _correction(self, b, mean, log_std, out):
+        """The replay strategy's loss side: agent i's per-row critic weights (n, B), ReF-ER's near
+        flags (n, B) or None, and the stored snapshot as tensors (None without a correction)."""
+        critic_w = b["w"].expand(self.n, -1)
+        if self.correction == "none":
+            return critic_w, None, None
+        a_max = max(self.act_dims)
+        old = {k: self._stack([p[k] for p in b["psi"]], a_max) for k in ("u", "mean", "log_std")}
+        # pre-tanh likelihood ratios of the stored sample: the tanh Jacobians of both policies cancel
+        log_ratio = (gaussian_log_prob(old["u"], mean.detach(), log_std.detach(), self.act_mask)
+                     - gaussian_log_prob(old["u"], old["mean"], old["log_std"], self.act_mask))  # (n, B)
         if self.correction == "is":
-            w_is = is_weights(log_ratio, keep, self.is_clip, self.is_normalize)
-            critic_w = critic_w * w_is
-            kept = w_is * keep
+            w_is = is_weights(log_ratio, b["keep"], self.is_clip, self.is_normalize)
+            kept, rows = w_is * b["keep"], b["rows"]
             out.update(is_weights=w_is.cpu().numpy(), is_weight_mean=(kept.sum(-1) / rows).tolist(),
                        is_weight_max=kept.max(-1).values.tolist(),
                        is_ess=(kept.sum(-1) ** 2 / (kept ** 2).sum(-1).clamp(min=1e-12)).tolist())
-        if self.correction == "refer":
-            c_max = self.c_max()
-            near = refer_near(log_ratio, c_max)
-            critic_w = critic_w * near  # a far row gives agent i's critic no gradient
-            out.update(far=(near == 0).T.cpu().numpy(), c_max=c_max)
+            return critic_w * w_is, None, old
+        c_max = self.c_max()
+        near = refer_near(log_ratio, c_max)
+        out.update(far=(near == 0).T.cpu().numpy(), c_max=c_max)
+        return critic_w * near, near, old  # a far row gives agent i's critic no gradient
 
-        # critic: y_i = r_i + gamma (1 - done) (min_k Qbar_i^k(s', a') - alpha_i log pi_i(a'_i | o'_i))
+    def _critic_step(self, b, critic_w, out):
+        """y_i = r_i + gamma (1 - done) (min_k Qbar_i^k(s', a') - alpha_i log pi_i(a'_i | o'_i)), a' from
+        the current actors; the twins' squared errors summed (as CleanRL). Returns |TD error| (B,)."""
+        alpha = self.log_alpha.exp().detach()
         with torch.no_grad():
-            next_a, next_logp = self.sample(*self.policy(next_obs))
-            q_next = self.q_values(self.critic_target, next_state, self._joint(next_a)[None]).min(0).values
-            y = rew + self.gamma * (1.0 - done) * (q_next - alpha[:, None] * next_logp)
-        q = self.q_values(self.critic, state, joint[None])
-        critic_loss = (((q - y) ** 2).sum(0) * critic_w).sum(-1) / rows  # (n,): twins summed, as CleanRL
+            next_a, next_logp = self.sample(*self.policy(b["next_obs"]))
+            q_next = self.q_values(self.critic_target, b["next_state"], self._joint(next_a)[None]).min(0).values
+            y = b["rew"] + self.gamma * (1.0 - b["done"]) * (q_next - alpha[:, None] * next_logp)
+        q = self.q_values(self.critic, b["state"], b["joint"][None])
+        critic_loss = (((q - y) ** 2).sum(0) * critic_w).sum(-1) / b["rows"]  # (n,)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.sum().backward()
         self.critic_opt.step()
+        out["critic_loss"] = critic_loss.tolist()
+        return (q.detach() - y).abs().mean(dim=(0, 1)).cpu().numpy().astype(np.float64)
 
-        # actor: agent i's own fresh action carries the gradient; the others' fresh actions are
-        # detached (SPEC.md section 6), so agent i's loss moves only agent i's policy
+    def _actor_step(self, b, mean, log_std, near, old, out):
+        """alpha_i log pi_i - min_k Q_i^k at agent i's fresh action; with ReF-ER,
+        beta_i near (that) + (1 - beta_i) KL(mu_i || pi_i). Returns log pi (n, B) of the fresh actions."""
+        # agent i's own fresh action carries the gradient; the others' fresh actions are detached,
+        # so agent i's loss moves only agent i's policy
+        alpha = self.log_alpha.exp().detach()
         a, logp = self.sample(mean, log_std)
         fresh = self._joint(a)
         joint_i = fresh.detach() + self.own_slice * (fresh - fresh.detach())  # (n, B, sum A)
         self.critic.requires_grad_(False)  # the actor step needs no critic weight gradients
-        q_pi = self.q_values(self.critic, state, joint_i).min(0).values
+        q_pi = self.q_values(self.critic, b["state"], joint_i).min(0).values
         terms = alpha[:, None] * logp - q_pi
-        if self.correction == "refer":
-            # beta_i near (alpha log pi - min Q) + (1 - beta_i) KL(mu_i || pi_i), the KL on every row
+        if self.correction == "refer":  # the KL term on every row, far ones included
             beta = self.refer_beta[:, None]
             kl = gaussian_kl(old["mean"], old["log_std"], mean, log_std, self.act_mask)
             terms = beta * near * terms + (1.0 - beta) * kl
-        # choice (ReF-ER): far rows count in the mean with a zero policy-gradient term, as the KL does
-        actor_loss = (terms * keep).sum(-1) / rows
+        # far rows (ReF-ER) count in the mean with a zero policy-gradient term, as the KL does
+        actor_loss = (terms * b["keep"]).sum(-1) / b["rows"]
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.sum().backward()
         self.actor_opt.step()
         self.critic.requires_grad_(True)
+        out["actor_loss"] = actor_loss.tolist()
+        return logp
 
-        if self.autotune:
-            alpha_loss = (-self.log_alpha.exp()[:, None] * (logp.detach() + self.target_entropy[:, None]) * keep).sum(-1) / rows
-            self.alpha_opt.zero_grad(set_to_none=True)
-            alpha_loss.sum().backward()
-            self.alpha_opt.step()
+    def _alpha_step(self, logp, b):
+        """Per-agent entropy tuning towards the target entropy -|A_i|, over every kept row."""
+        alpha_loss = (-self.log_alpha.exp()[:, None] * (logp.detach() + self.target_entropy[:, None])
+                      * b["keep"]).sum(-1) / b["rows"]
+        self.alpha_opt.zero_grad(set_to_none=True)
+        alpha_loss.sum().backward()
+        self.alpha_opt.step()
 
-        with torch.no_grad():
-            torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), self.tau)
-            td = (q.detach() - y).abs().mean(dim=(0, 1))
-            if self.correction == "refer":
-                # choice: the buffer's far fraction as it stood before this batch's flags were
-                # refreshed (run.py refreshes them right after), one update of lag
-                far = 1.0 - near.mean(-1) if far_fraction is None else torch.as_tensor(far_fraction, device=dev).float()
-                eta = self.refer_eta
-                self.refer_beta.copy_(torch.where(far > self.refer_d, (1 - eta) * self.refer_beta,
-                                                  (1 - eta) * self.refer_beta + eta))
-                out["beta"] = self.refer_beta.tolist()
-            self.n_updates += 1
-        out.update(critic_loss=critic_loss.tolist(), actor_loss=actor_loss.tolist(), alpha=self.log_alpha.exp().tolist(),
-                   td_error=td.cpu().numpy().astype(np.float64),
-                   psi_new=[dict(mean=m, log_std=s) for m, s in zip(self._unstack(mean), self._unstack(log_std))])
-        return out
+    @torch.no_grad()
+    def _polyak(self):
+        for target, source in zip(self.critic_target.parameters(), self.critic.parameters()):
+            target.lerp_(source, self.tau)  # a handful of stacked tensors: a plain loop costs nothing
+
+    @torch.no_grad()
+    def _refer_beta_step(self, near, far_fraction, out):
+        """beta_i shrinks by (1 - eta) while the far fraction exceeds D, else moves eta towards 1.
+        The far fraction is the buffer's from before this batch's flags are stored (run.py stores
+        them right after): one update of lag."""
+        far = 1.0 - near.mean(-1) if far_fraction is None else torch.as_tensor(far_fraction, device=self.device).float()
+        eta = self.refer_eta
+        self.refer_beta.copy_(torch.where(far > self.refer_d, (1 - eta) * self.refer_beta,
+                                          (1 - eta) * self.refer_beta + eta))
+        out["beta"] = self.refer_beta.tolist()
 
     # --- checkpoints --------------------------------------------------------------------------
 

@@ -11,20 +11,25 @@ Algorithm 1 of the paper, line by line:
     p(tau) = (delta(tau) + eps)^alpha      td_priority
     P(tau) = p(tau) / sum_{W_t} p          sample_indices
 
-These pure functions are the specification. `ReplayBuffer` runs the same loop fast: it stores each
-transition with the policy snapshot psi that acted, caches its drift C, and samples a batch in
-time that grows with log(capacity) instead of capacity. The tests check that its sampling
-distribution is the one `sample_indices` defines.
+These pure functions are the specification. `ReplayBuffer` runs the loop: it stores each
+transition with the snapshot psi of the policy that acted, caches each row's drift C, moves zeta
+with the controller, and leaves the window and the draws to a sampling index:
 
-How the fast path works. zeta only ever moves by factors of kappa from zeta_0, so it lives on a
-ladder zeta_0 kappa^k. Each row sits in the drift bucket of the lowest rung at or above its drift,
-so the window at rung k is the union of buckets <= k. Rows are grouped in blocks of FAN; the buffer
-keeps, per bucket and block, the summed priority, and a FAN-ary hierarchy of the summed priority
-inside the current window. A draw picks a top node by one small cumsum, descends, and picks a row
-inside its block; moving zeta by one rung adds or drops one bucket's block sums. Rungs off the
-ladder (reachable only with the safeguards off) fall back to the reference functions, exactly.
+  * `FlatIndex` (index="flat") is Algorithm 1 as written: every sample builds the window with
+    consistency_window and draws with sample_indices, and drift comes from policy_drift. It costs
+    O(|B|) per sample: the version to read beside the paper.
+  * `LadderIndex` (index="ladder", the default) samples from the same distribution in time that
+    grows with log(capacity), so that it stays fast at millions of rows.
 
-Departures from the paper (SPEC.md section 4; each can be switched off):
+zeta only ever moves by factors of kappa from zeta_0, so it lives on a ladder of radii zeta_0 kappa^k
+(`Ladder`); k is the rung. The ladder index keeps each row in the drift bucket of the lowest rung at
+or above its drift, so the window at rung k is the union of buckets <= k. Rows are grouped in blocks
+of FAN; it keeps, per bucket and block, the summed priority, and a FAN-ary hierarchy of the summed
+priority inside the current window. A draw picks a top node by one small cumsum, descends, and picks
+a row inside its block; moving zeta by a rung adds or drops one bucket's block sums. Rungs off the
+tabulated ladder (reachable only with the safeguards off) use the reference functions, exactly.
+
+Safeguards beyond Algorithm 1 (each can be switched off; the README's "Departures" says why):
   * `clamp_zeta`: zeta is kept within the drift buckets that hold rows, where moving it changes the
     window. The paper's open-loop rule otherwise runs zeta off to 0 or infinity in a few dozen steps.
   * `min_window`: if fewer than `min_window` rows are inside the window, it is widened, rung by rung,
@@ -35,6 +40,7 @@ Departures from the paper (SPEC.md section 4; each can be switched off):
     taken literally).
 """
 
+import inspect
 import json
 import math
 import os
@@ -59,8 +65,9 @@ POLICY_KINDS = {
     "deterministic": (("mu",), ("mu",)),
 }
 
-FAN = 32  # rows per block, and children per node of the sampling hierarchy
+FAN = 32  # rows per block, and children per node of the ladder index's hierarchy
 TOP = 1024  # the hierarchy stops once a level has at most this many nodes (one cumsum draws there)
+_TINY, _HUGE = float(np.finfo(np.float32).tiny), float(np.finfo(np.float32).max)  # priorities are float32
 
 
 # ---------------------------------------------------------------------------------------------
@@ -142,7 +149,7 @@ def sample_indices(priority, window, batch_size, rng):
 
     priority: (n,) >= 0; window: (n,) bool; rng: np.random.Generator. Returns (batch_size,) int64.
     """
-    mass = np.cumsum(np.where(window, priority, 0.0))
+    mass = np.cumsum(np.where(window, np.asarray(priority, np.float64), 0.0))
     if not mass.size or mass[-1] <= 0:
         raise ValueError("the window holds no row with positive priority: nothing to sample")
     # side="right": the first row whose cumulative mass exceeds u, so zero-mass rows are never drawn
@@ -150,42 +157,102 @@ def sample_indices(priority, window, batch_size, rng):
 
 
 # ---------------------------------------------------------------------------------------------
-# Storage
+# The radii the controller reaches, and the two sampling indexes
 # ---------------------------------------------------------------------------------------------
 
-@dataclass
-class Batch:
-    """A sampled minibatch. Per-agent lists hold (B, dim_i) float32 arrays.
+class Ladder:
+    """The radii zeta_0 kappa^k of Algorithm 1's controller; the whole number k is the rung.
 
-    rew: (B, N); state, next_state: (B, state_dim); terminated: (B,) (1.0 = terminal; truncation is
-    never stored as terminal); psi: per agent a dict of (B, A_i) arrays, the snapshot recorded when
-    the row was collected; idx: (B,) row indices for update_priorities / update_drift; weights: (B,)
-    loss weights (ones unless PER weights are on).
+    Rungs -R..R are tabulated in `zetas` (zeta_0 1e-8 .. 1e8, at most 30 rungs a side). A row's
+    bucket is the index of the lowest tabulated radius at or above its drift (2R + 1 above them all).
     """
-    obs: list
-    act: list
-    rew: np.ndarray
-    next_obs: list
-    state: np.ndarray
-    next_state: np.ndarray
-    terminated: np.ndarray
-    psi: list
-    idx: np.ndarray
-    weights: np.ndarray
+
+    def __init__(self, zeta_0, kappa):
+        self.zeta_0, self.kappa = zeta_0, kappa
+        self.R = min(30, math.ceil(8 * math.log(10) / math.log(kappa)))
+        self.zetas = zeta_0 * kappa ** np.arange(-self.R, self.R + 1, dtype=np.float64)
+
+    def zeta(self, rung):
+        i = rung + self.R
+        return float(self.zetas[i]) if 0 <= i < len(self.zetas) else self.zeta_0 * self.kappa ** rung
+
+    def tabulated(self, rung):
+        return -self.R <= rung <= self.R
+
+    def rung_at_least(self, d):
+        """The lowest rung whose radius is >= d."""
+        if d <= 0:
+            return -self.R
+        k = math.ceil(math.log(d / self.zeta_0) / math.log(self.kappa))
+        while self.zeta(k) < d:
+            k += 1
+        while self.zeta(k - 1) >= d:
+            k -= 1
+        return k
+
+    def bucket(self, drift):
+        """drift (m,) -> bucket (m,) int8."""
+        return np.searchsorted(self.zetas, drift).astype(np.int8)
 
 
-_TINY, _HUGE = float(np.finfo(np.float32).tiny), float(np.finfo(np.float32).max)  # priorities are float32
+# Both indexes answer the same questions about the rows stored (n of them), for the window at a rung
+# (`ladder` None: the strategy has no window, and every stored row is in it):
+#   set(rows, priority)          rows (m,) unique, whose drift the storage has just written
+#   count(rung, n)               rows in the window
+#   held(n)                      the lowest and highest rungs of the stored rows' buckets
+#   rung_holding(m, rung, n)     the rung the window is widened to so that it holds m rows
+#   sample(rung, n, B, rng)      B i.i.d. rows, P = p / sum of p over the window
+#   probabilities(rung, n)       that P per row (n,)
+#   min_priority(rung, n)        the window's smallest priority (for PER weights)
+#   arrays(n) / restore(f, n)    checkpoints
 
+class FlatIndex:
+    """Algorithm 1 as written: every question is answered from the cached drift of all rows."""
 
-def _check_int(name, value, low):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}; got {value!r}")
-    return int(value)
+    def __init__(self, capacity, ladder, drift, per_weights):
+        self.ladder, self.drift = ladder, drift
+        self.priority = np.zeros(capacity, np.float32)
 
+    def window(self, rung, n):
+        """W_t at the rung's radius: (n,) bool."""
+        if self.ladder is None:
+            return np.ones(n, bool)
+        return consistency_window(self.drift[:n], self.ladder.zeta(rung))
 
-def _check_finite(name, x):
-    if not np.isfinite(x).all():
-        raise ValueError(f"{name} contains NaN or inf")
+    def set(self, rows, priority):
+        self.priority[rows] = priority
+
+    def count(self, rung, n):
+        return int(np.count_nonzero(self.window(rung, n)))
+
+    def held(self, n):
+        drift, ladder = self.drift[:n], self.ladder
+        low = min(max(ladder.rung_at_least(float(drift.min())), -ladder.R), ladder.R + 1)
+        return low, max(ladder.rung_at_least(float(drift.max())), -ladder.R)
+
+    def rung_holding(self, m, rung, n):
+        if self.count(rung, n) >= m:
+            return rung
+        return max(rung, self.ladder.rung_at_least(float(np.partition(self.drift[:n], m - 1)[m - 1])))
+
+    def sample(self, rung, n, batch_size, rng):
+        return sample_indices(self.priority[:n], self.window(rung, n), batch_size, rng)
+
+    def probabilities(self, rung, n):
+        weight = np.where(self.window(rung, n), self.priority[:n].astype(np.float64), 0.0)
+        return weight / max(weight.sum(), np.finfo(np.float64).tiny)  # all 0 for an empty window
+
+    def min_priority(self, rung, n):
+        return self.priority[:n][self.window(rung, n)].min(initial=np.inf)
+
+    def arrays(self, n):
+        return dict(priority=self.priority[:n])
+
+    def restore(self, f, n):
+        self.priority[:n] = f["priority"]
+
+    def nbytes(self):
+        return self.priority.nbytes
 
 
 _BEFORE = np.triu(np.ones((FAN, FAN)), 1)  # weights @ _BEFORE: the mass of each child's elders
@@ -204,6 +271,338 @@ def _choose(weights, u):
     return child, u - before[np.arange(len(u)), child]
 
 
+class LadderIndex:
+    """The same answers as FlatIndex from sums kept per drift bucket and block of FAN rows, so that
+    a draw costs O(log capacity) instead of O(|B|). The sums are updated incrementally in float64; a
+    draw that rounding sends to a row outside the window is redrawn, so the distribution stays exact."""
+
+    def __init__(self, capacity, ladder, drift, per_weights):
+        self.ladder, self.drift = ladder, drift
+        # windowed: one bucket per tabulated rung plus one above them; then one more for empty rows
+        self._n_buckets = len(ladder.zetas) + 1 if ladder is not None else 1
+        self._empty = self._n_buckets
+        n_blocks = -(-capacity // FAN)
+        # float32 halves the memory a draw touches; the sums over blocks are kept in float64
+        self.priority = np.zeros(n_blocks * FAN, np.float32)  # padded to whole blocks, zero mass
+        self.bucket = np.full(n_blocks * FAN, self._empty, np.int8)
+        self._count = np.zeros(self._n_buckets + 1, np.int64)
+        self._count[self._empty] = capacity
+        # window mass per node: level 0 per block, level l per FAN^l blocks, padded to whole parents
+        sizes = [n_blocks]
+        while sizes[-1] > TOP:
+            sizes.append(-(-sizes[-1] // FAN))
+        self._mass = [np.zeros(sizes[l + 1] * FAN if l + 1 < len(sizes) else sizes[l]) for l in range(len(sizes))]
+        # per block and bucket, block-major: a row's old and new bucket share cache lines
+        self._bucket_mass = np.zeros((len(self._mass[0]), self._n_buckets + 1))
+        self._window_level = ladder.R if ladder is not None else 0  # the bucket index the window mass is at
+        # PER weights' normaliser needs the window's minimum priority: per bucket and block, exact
+        self._block_min = np.full((self._n_buckets + 1, n_blocks), np.inf) if per_weights else None
+        self._bucket_min = np.full(self._n_buckets + 1, np.inf) if per_weights else None
+        self._used = 0  # blocks that have held rows: past them every sum is zero
+
+    def _level(self, rung):
+        return rung + self.ladder.R if self.ladder is not None else 0
+
+    def _tabulated(self, level):
+        return 0 <= level < len(self.ladder.zetas) if self.ladder is not None else level == 0
+
+    # --- writing --------------------------------------------------------------------------------
+
+    def set(self, rows, priority):
+        """Give unique rows (m,) the bucket of their drift and priority (m,), keeping every sum in step."""
+        bucket = self.ladder.bucket(self.drift[rows]) if self.ladder is not None else np.zeros(len(rows), np.int8)
+        priority = priority.astype(np.float32)  # the sums add exactly the values stored
+        old_bucket, old_p = self.bucket[rows], self.priority[rows].astype(np.float64)
+        new_p, blocks = priority.astype(np.float64), rows // FAN
+        # (block, bucket) as one flat index: NumPy's 1-d add.at is several times faster than 2-d
+        cell, flat = blocks * self._bucket_mass.shape[1], self._bucket_mass.reshape(-1)
+        np.add.at(flat, cell + old_bucket, -old_p)
+        np.add.at(flat, cell + bucket, new_p)
+        np.add.at(self._count, old_bucket, -1)
+        np.add.at(self._count, bucket, 1)
+        level = self._window_level
+        self._add_mass(blocks, new_p * (bucket <= level) - old_p * (old_bucket <= level))
+        self.bucket[rows], self.priority[rows] = bucket, priority
+        self._used = max(self._used, int(blocks.max()) + 1)
+        if self._block_min is not None:
+            self._refresh_min(np.concatenate([old_bucket, bucket]), np.concatenate([blocks, blocks]))
+
+    def _add_mass(self, blocks, delta):
+        """Add delta (m,) of window mass to blocks (m,) and their ancestors (duplicates add up)."""
+        for mass in self._mass:
+            np.add.at(mass, blocks, delta)
+            blocks = blocks // FAN
+
+    def _refresh_min(self, buckets, blocks):
+        """Recompute the minimum priority of the touched (bucket, block) pairs and buckets."""
+        rows = blocks[:, None] * FAN + np.arange(FAN)
+        inside = self.bucket[rows] == buckets[:, None]
+        self._block_min[buckets, blocks] = np.where(inside, self.priority[rows], np.inf).min(axis=1)
+        for b in np.unique(buckets):  # the few buckets touched, not rows; only blocks that held rows
+            self._bucket_min[b] = self._block_min[b, :self._used].min()
+
+    # --- the window -----------------------------------------------------------------------------
+
+    def count(self, rung, n):
+        level = self._level(rung)
+        if self.ladder is None:
+            return n
+        if self._tabulated(level):
+            return int(self._count[:level + 1].sum())
+        return int(np.count_nonzero(consistency_window(self.drift[:n], self.ladder.zeta(rung))))
+
+    def held(self, n):
+        held = np.flatnonzero(self._count[:self._n_buckets])
+        low = int(held[0]) - self.ladder.R
+        high = (int(held[-1]) - self.ladder.R if held[-1] < len(self.ladder.zetas)
+                else self.ladder.rung_at_least(float(self.drift[:n].max())))
+        return low, high
+
+    def rung_holding(self, m, rung, n):
+        i, zetas = self._level(rung), self.ladder.zetas
+        if 0 <= i < len(zetas):
+            held = np.cumsum(self._count[:len(zetas)])  # rows in the window at each rung
+            if held[i] >= m:
+                return rung
+            j = int(np.searchsorted(held, m))  # the first rung whose window holds m rows
+            if j < len(zetas):
+                return j - self.ladder.R
+        drift = self.drift[:n]  # off the table: count exactly
+        if np.count_nonzero(consistency_window(drift, self.ladder.zeta(rung))) >= m:
+            return rung
+        return max(rung, self.ladder.rung_at_least(float(np.partition(drift, m - 1)[m - 1])))
+
+    def min_priority(self, rung, n):
+        level = self._level(rung)
+        if self._tabulated(level):
+            return self._bucket_min[:level + 1].min()
+        return self.priority[:n][consistency_window(self.drift[:n], self.ladder.zeta(rung))].min(initial=np.inf)
+
+    # --- sampling -------------------------------------------------------------------------------
+
+    def sample(self, rung, n, batch_size, rng):
+        level = self._level(rung)
+        if self._tabulated(level):
+            return self._sample_fast(batch_size, level, rng)
+        # a radius off the table (the safeguards off): the reference functions, exactly
+        return sample_indices(self.priority[:n], consistency_window(self.drift[:n], self.ladder.zeta(rung)),
+                              batch_size, rng)
+
+    def probabilities(self, rung, n):
+        """P per row (n,) as a draw sees it: its priority over the window mass at the top."""
+        level = self._level(rung)
+        if not self._tabulated(level):
+            weight = np.where(consistency_window(self.drift[:n], self.ladder.zeta(rung)),
+                              self.priority[:n].astype(np.float64), 0.0)
+            return weight / max(weight.sum(), np.finfo(np.float64).tiny)
+        if self._window_level != level:
+            self._move_window(level)
+        weight = (self.priority[:n] * (self.bucket[:n] <= level)).astype(np.float64)
+        return weight / max(self._mass[-1].sum(), np.finfo(np.float64).tiny)  # all 0 for an empty window
+
+    def _move_window(self, level):
+        """Put the window mass at bucket index `level`: add or drop whole buckets' block sums."""
+        if level > self._window_level:
+            self._mass[0] += self._bucket_mass[:, self._window_level + 1:level + 1].sum(axis=1)
+        else:
+            self._mass[0] -= self._bucket_mass[:, level + 1:self._window_level + 1].sum(axis=1)
+            np.maximum(self._mass[0], 0.0, out=self._mass[0])  # rounding residue below 0
+        for below, above in zip(self._mass, self._mass[1:]):  # parents summed afresh: no residue
+            n = len(below) // FAN
+            above[:n] = below.reshape(n, FAN).sum(axis=1)
+        self._window_level = level
+
+    def _sample_fast(self, batch_size, level, rng):
+        """Draw rows with P proportional to priority over buckets <= level, top node to row."""
+        if self._window_level != level:
+            self._move_window(level)
+        if not self._count[:level + 1].any():
+            raise ValueError(f"the window at zeta={self.ladder.zeta(level - self.ladder.R):.3g} is empty "
+                             "(min_window and clamp_zeta are off): nothing to sample")
+        top = self._mass[-1]
+        below = np.cumsum(top)
+        if not below[-1] > 0:
+            raise ValueError("the window holds no row with positive priority: nothing to sample")
+        u = rng.random(batch_size) * below[-1]
+        node = np.minimum(np.searchsorted(below, u, side="right"), len(top) - 1)
+        u -= below[node] - top[node]
+        for mass in self._mass[-2::-1]:  # a node's children are one contiguous run of FAN: one take
+            child, u = _choose(mass.reshape(-1, FAN).take(node, axis=0), u)
+            node = node * FAN + child
+        weights = self.priority.reshape(-1, FAN).take(node, axis=0).astype(np.float64)
+        if self._count[level + 1:self._empty].any():  # some stored rows lie outside the window
+            weights *= self.bucket.reshape(-1, FAN).take(node, axis=0) <= level
+        child, u = _choose(weights, u)
+        idx = node * FAN + child
+        # Rounding (or a node whose window mass is only a rounding residue) can land a draw on a
+        # row outside the window; redrawing those keeps the distribution exact.
+        missed = weights[np.arange(batch_size), child] <= 0
+        if missed.any():
+            idx[missed] = self._sample_fast(int(missed.sum()), level, rng)
+        return idx
+
+    # --- checkpoints ----------------------------------------------------------------------------
+
+    def arrays(self, n):
+        """What the stored rows occupy: past their blocks every sum is zero, so a checkpoint's size
+        follows the rows stored, not the capacity."""
+        used = -(-n // FAN)
+        out = dict(priority=self.priority[:n], bucket=self.bucket[:n], count=self._count,
+                   bucket_mass=self._bucket_mass[:used], window_level=np.int64(self._window_level))
+        out.update({f"mass{l}": m[:-(-used // FAN ** l)] for l, m in enumerate(self._mass)})
+        if self._block_min is not None:
+            out.update(block_min=self._block_min[:, :used], bucket_min=self._bucket_min)
+        return out
+
+    def restore(self, f, n):
+        self.priority[:n], self.bucket[:n], self._count[:] = f["priority"], f["bucket"], f["count"]
+        self._bucket_mass[:len(f["bucket_mass"])] = f["bucket_mass"]
+        for l, m in enumerate(self._mass):
+            saved = f[f"mass{l}"]
+            m[:len(saved)] = saved
+        if self._block_min is not None:
+            block_min = f["block_min"]
+            self._block_min[:, :block_min.shape[1]], self._bucket_min[:] = block_min, f["bucket_min"]
+        self._window_level, self._used = int(f["window_level"]), -(-n // FAN)
+
+    def nbytes(self):
+        arrays = [self.priority, self.bucket, self._count, self._bucket_mass, *self._mass]
+        return sum(a.nbytes for a in arrays + ([self._block_min] if self._block_min is not None else []))
+
+
+INDEXES = {"flat": FlatIndex, "ladder": LadderIndex}
+
+
+# ---------------------------------------------------------------------------------------------
+# Storage
+# ---------------------------------------------------------------------------------------------
+
+@dataclass
+class Batch:
+    """A sampled minibatch. Per-agent lists hold (B, dim_i) float32 arrays.
+
+    rew: (B, N); state, next_state: (B, state_dim); terminated: (B,) (1.0 = terminal; truncation is
+    never stored as terminal); psi: per agent a dict of (B, A_i) arrays, the snapshot recorded when
+    the row was collected; idx: (B,) row indices for update; weights: (B,) loss weights (ones
+    unless PER weights are on).
+    """
+    obs: list
+    act: list
+    rew: np.ndarray
+    next_obs: list
+    state: np.ndarray
+    next_state: np.ndarray
+    terminated: np.ndarray
+    psi: list
+    idx: np.ndarray
+    weights: np.ndarray
+
+
+def _check_int(name, value, low):
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}; got {value!r}")
+    return int(value)
+
+
+def _check_finite(name, x):
+    if not np.isfinite(x).all():
+        raise ValueError(f"{name} contains NaN or inf")
+
+
+def _check_settings(strategy, kind, obs_dims, act_dims, zeta_target, kappa, alpha, eps, beta0, refresh_rows, index):
+    """ReplayBuffer's settings that are not plain counts; a ValueError names the first bad one."""
+    for name, value, allowed in (("strategy", strategy, STRATEGIES), ("kind", kind, POLICY_KINDS),
+                                 ("index", index, INDEXES)):
+        if value not in allowed:
+            raise ValueError(f"{name} must be one of {list(allowed)}; got {value!r}")
+    if len(obs_dims) != len(act_dims) or not len(obs_dims):
+        raise ValueError(f"obs_dims and act_dims must list the same N >= 1 agents; "
+                         f"got {len(obs_dims)} and {len(act_dims)}")
+    for name, value, ok, rule in (("kappa", kappa, lambda v: v > 1, "> 1"),
+                                  ("zeta_target", zeta_target, lambda v: v > 0, "> 0"),
+                                  ("alpha", alpha, lambda v: v >= 0, ">= 0"),
+                                  ("eps", eps, lambda v: v > 0, "> 0")):
+        if not isinstance(value, (int, float, np.number)) or not np.isfinite(value) or not ok(value):
+            raise ValueError(f"{name} must be a finite number {rule}; got {value!r}")
+    if beta0 is not None and not (isinstance(beta0, (int, float)) and 0 <= beta0 <= 1):
+        raise ValueError(f"beta0 must be None (off) or in [0, 1]; got {beta0!r}")
+    if refresh_rows != "all":
+        _check_int("refresh_rows (or 'all')", refresh_rows, 0)
+    if STRATEGIES[strategy]["prioritized"] and np.float32(eps) ** np.float32(alpha) < _TINY:
+        # a row with zero TD error would get priority 0 in float32: it could never be drawn
+        raise ValueError(f"alpha={alpha} and eps={eps} give the smallest priority eps**alpha = "
+                         f"{eps ** alpha:.3g}, below float32's smallest normal number ({_TINY:.3g}); "
+                         "use a larger eps or a smaller alpha")
+
+
+def _layout(obs_dims, act_dims, state_dim, kind):
+    """Where each field sits in a row's float32 record: {field: columns}, and per-agent columns of
+    each per-agent field {field: [slice per agent]}. Each field holds all agents side by side
+    (obs_0 | obs_1 | ...), so drift over all agents is one vectorised pass; the snapshot fields come
+    last, side by side."""
+    n = len(obs_dims)
+    per_agent = {"obs": obs_dims, "next_obs": obs_dims, "act": act_dims}
+    per_agent.update({key: act_dims for key in POLICY_KINDS[kind][0]})
+    widths = dict(obs=sum(obs_dims), next_obs=sum(obs_dims), act=sum(act_dims), rew=n, state=state_dim,
+                  next_state=state_dim, terminated=1)
+    widths.update({key: sum(act_dims) for key in POLICY_KINDS[kind][0]})
+    field, start = {}, 0
+    for name, width in widths.items():
+        field[name] = slice(start, start + width)
+        start += width
+    agents = {}
+    for name, dims in per_agent.items():
+        edges = field[name].start + np.cumsum([0] + list(dims))
+        agents[name] = [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
+    return field, agents, start
+
+
+def _rows(name, x, width, n):
+    """x as (n, width) float32, checked finite; one row may come as (width,)."""
+    a = np.asarray(x, np.float32)
+    if a.shape != (n, width) and not (n == 1 and a.shape == (width,)):
+        raise ValueError(f"{name} must have shape ({n}, {width}); got {a.shape}")
+    _check_finite(name, a)
+    return a.reshape(n, width)
+
+
+def _side_by_side(name, xs, dims, n, check=True, dtype=np.float32):
+    """A per-agent list of (n, dims[i]) arrays (checked, and with check, finite) side by side:
+    (n, sum dims)."""
+    if not isinstance(xs, (list, tuple)) or len(xs) != len(dims):
+        got = f"{type(xs).__name__} of length {len(xs)}" if hasattr(xs, "__len__") else type(xs).__name__
+        raise ValueError(f"{name} must be a list of {len(dims)} per-agent arrays; got {got}")
+    xs = [np.asarray(x) for x in xs]
+    for i, (x, d) in enumerate(zip(xs, dims)):
+        if x.shape != (n, d) and not (n == 1 and x.shape == (d,)):
+            raise ValueError(f"{name}[{i}] must have shape ({n}, {d}); got {x.shape}")
+    side_by_side = np.concatenate([x.reshape(n, d) for x, d in zip(xs, dims)], axis=1, dtype=dtype)
+    if check:
+        _check_finite(name, side_by_side)
+    return side_by_side
+
+
+def _snapshot(name, psi, act_dims, n, keys, kind, check=True, dtype=np.float32):
+    """A per-agent list of snapshot dicts, checked: {key: (n, sum act_dims)}."""
+    if not isinstance(psi, (list, tuple)) or len(psi) != len(act_dims):
+        raise ValueError(f"{name} must be a list of {len(act_dims)} per-agent dicts")
+    for i, p in enumerate(psi):
+        missing = [k for k in keys if not isinstance(p, dict) or k not in p]
+        if missing:
+            raise ValueError(f"{name}[{i}] must be a dict with keys {list(keys)} for kind {kind!r}; "
+                             f"missing {missing}")
+    return {k: _side_by_side(f"{name}[.][{k!r}]", [p[k] for p in psi], act_dims, n, check, dtype) for k in keys}
+
+
+def _check_idx(idx, size):
+    idx = np.asarray(idx)
+    if idx.ndim != 1 or not (idx.dtype.kind in "iu" or idx.size == 0):
+        raise ValueError(f"idx must be a 1-d integer array; got {idx.dtype} of shape {idx.shape}")
+    if idx.size and (idx.min() < 0 or idx.max() >= size):
+        raise ValueError(f"idx must lie in [0, {size}) (the rows stored); got values in [{idx.min()}, {idx.max()}]")
+    return idx.astype(np.int64, copy=False)
+
+
 class ReplayBuffer:
     """A FIFO replay buffer for N agents that implements every strategy's sampling.
 
@@ -215,14 +614,14 @@ class ReplayBuffer:
     min_window: the smallest window (None = each sample call's batch size, 0 = off).
     clamp_zeta: keep zeta where it changes the window. refresh_rows, refresh_every: `refresh_drift`
     recomputes the drift of refresh_rows * refresh_every round-robin rows on every refresh_every-th
-    call (refresh_rows per call on average; "all": every row). One larger pass every few updates
-    costs far less than many small ones (fixed costs per pass; caches cold after a learner update)
-    and bounds staleness the same way, give or take refresh_every updates; refresh_every=1 with
-    refresh_rows="all" is Algorithm 1 taken literally. median_rows: the random subset the
-    controller takes the median over. seed: int, None or np.random.Generator.
+    call (refresh_rows per call on average; "all": every row): one larger pass every few updates
+    costs far less than many small ones and bounds staleness the same way. median_rows: the random
+    subset the controller takes the median over. index: "ladder" (fast) or "flat" (Algorithm 1 as
+    written, O(|B|) per sample); both sample from the same distribution. seed: int, None or
+    np.random.Generator.
 
-    Per learner update: sample; update (the batch's TD error and fresh snapshot: update_priorities
-    and update_drift in one call); refresh_drift; update_radius.
+    Per learner update: update_radius; sample; update (the batch's TD error and fresh snapshot);
+    refresh_drift.
 
     Relation to Definition 1: a sampled row's *cached* drift is <= zeta_eff, but the cache may be
     stale by up to one refresh sweep. `consistent(idx, psi_new)` recomputes the batch's drift from
@@ -233,34 +632,13 @@ class ReplayBuffer:
     def __init__(self, obs_dims, act_dims, state_dim, capacity, kind="gaussian", strategy="pcper",
                  zeta_target=0.04, kappa=3.0, alpha=0.6, eps=1e-6, beta0=None, beta_steps=1_000_000,
                  min_window=None, clamp_zeta=True, refresh_rows=32, refresh_every=32, median_rows=4096,
-                 seed=None):
-        if strategy not in STRATEGIES:
-            raise ValueError(f"strategy must be one of {list(STRATEGIES)}; got {strategy!r}")
-        if kind not in POLICY_KINDS:
-            raise ValueError(f"kind must be one of {list(POLICY_KINDS)}; got {kind!r}")
-        if len(obs_dims) != len(act_dims) or not len(obs_dims):
-            raise ValueError(f"obs_dims and act_dims must list the same N >= 1 agents; "
-                             f"got {len(obs_dims)} and {len(act_dims)}")
+                 index="ladder", seed=None):
+        _check_settings(strategy, kind, obs_dims, act_dims, zeta_target, kappa, alpha, eps, beta0, refresh_rows, index)
         self.obs_dims = [_check_int("obs_dims[i]", d, 1) for d in obs_dims]
         self.act_dims = [_check_int("act_dims[i]", d, 1) for d in act_dims]
         self.state_dim = _check_int("state_dim", state_dim, 1)
         self.capacity = _check_int("capacity", capacity, 1)
-        for name, value, ok, rule in (("kappa", kappa, lambda v: v > 1, "> 1"),
-                                      ("zeta_target", zeta_target, lambda v: v > 0, "> 0"),
-                                      ("alpha", alpha, lambda v: v >= 0, ">= 0"),
-                                      ("eps", eps, lambda v: v > 0, "> 0")):
-            if not isinstance(value, (int, float, np.number)) or not np.isfinite(value) or not ok(value):
-                raise ValueError(f"{name} must be a finite number {rule}; got {value!r}")
-        if beta0 is not None and not (isinstance(beta0, (int, float)) and 0 <= beta0 <= 1):
-            raise ValueError(f"beta0 must be None (off) or in [0, 1]; got {beta0!r}")
-        if refresh_rows != "all":
-            _check_int("refresh_rows (or 'all')", refresh_rows, 0)
-        if STRATEGIES[strategy]["prioritized"] and np.float32(eps) ** np.float32(alpha) < _TINY:
-            # a row with zero TD error would get priority 0 in float32: it could never be drawn
-            raise ValueError(f"alpha={alpha} and eps={eps} give the smallest priority eps**alpha = "
-                             f"{eps ** alpha:.3g}, below float32's smallest normal number ({_TINY:.3g}); "
-                             "use a larger eps or a smaller alpha")
-        self.kind, self.strategy = kind, strategy
+        self.kind, self.strategy, self.index_kind = kind, strategy, index
         self.prioritized = STRATEGIES[strategy]["prioritized"]
         self.windowed = STRATEGIES[strategy]["windowed"]
         self.zeta_target, self.kappa = float(zeta_target), float(kappa)
@@ -273,60 +651,23 @@ class ReplayBuffer:
         self.rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
         self.n_agents = len(self.obs_dims)
 
-        # One float32 record per row, so a batch is one gather. Each field holds all agents side by
-        # side (obs_0 | obs_1 | ...), so drift over all agents is one vectorised pass.
-        self._agent_cols = {"obs": self.obs_dims, "next_obs": self.obs_dims, "act": self.act_dims}
-        self._agent_cols.update({key: self.act_dims for key in POLICY_KINDS[kind][0]})
-        widths = dict(obs=sum(self.obs_dims), next_obs=sum(self.obs_dims), act=sum(self.act_dims),
-                      rew=self.n_agents, state=self.state_dim, next_state=self.state_dim, terminated=1)
-        widths.update({key: sum(self.act_dims) for key in POLICY_KINDS[kind][0]})
-        self._field, start = {}, 0
-        for name, width in widths.items():
-            self._field[name] = slice(start, start + width)
-            start += width
-        self.record = np.zeros((self.capacity, start), np.float32)
-        keys = POLICY_KINDS[kind][0]  # the snapshot fields are the record's last, side by side
+        # One float32 record per row, so a batch is one gather.
+        self._field, self._agent_slices, width = _layout(self.obs_dims, self.act_dims, self.state_dim, kind)
+        self.record = np.zeros((self.capacity, width), np.float32)
+        keys = POLICY_KINDS[kind][0]
         self._psi_columns = slice(self._field[keys[0]].start, self._field[keys[-1]].stop)
         self._psi_in_columns = {k: slice(self._field[k].start - self._psi_columns.start,
                                          self._field[k].stop - self._psi_columns.start) for k in keys}
         self._act_starts = np.cumsum([0] + self.act_dims[:-1])
-        # per-agent column slices of each per-agent field, for handing out batch views
-        self._agent_slices = {}
-        for name, dims in self._agent_cols.items():
-            edges = self._field[name].start + np.cumsum([0] + dims)
-            self._agent_slices[name] = [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
-
-        # The ladder zeta_0 kappa^k, k in [-R, R], spans zeta_0 * 1e-8 .. 1e8 (at most 30 rungs a side).
-        self._R = min(30, math.ceil(8 * math.log(10) / math.log(self.kappa)))
-        self.ladder = self.zeta_target * self.kappa ** np.arange(-self._R, self._R + 1, dtype=np.float64)
-        # windowed: one bucket per rung plus one above the ladder; then one more for empty rows
-        self._n_buckets = len(self.ladder) + 1 if self.windowed else 1
-        self._empty = self._n_buckets
-        n_blocks = -(-self.capacity // FAN)
-        # float32 halves the memory a draw touches; the sums over blocks are kept in float64
-        self.priority = np.zeros(n_blocks * FAN, np.float32)  # padded to whole blocks, zero mass
-        self.bucket = np.full(n_blocks * FAN, self._empty, np.int8)
-        self.drift = np.zeros(self.capacity, np.float32)
+        self.drift = np.zeros(self.capacity, np.float32)  # the cached C(tau) per row
         # per row: insertion count (for replay age) and update count when its drift was computed
         # (staleness), side by side so a batch's logging figures cost one gather
         self._stamps = np.zeros((self.capacity, 2), np.int64)
         self.added_at, self.drift_at = self._stamps[:, 0], self._stamps[:, 1]
-        # scratch for de-duplicating a batch's rows: one slot per row, see _distinct
-        self._slot = np.zeros(self.capacity, np.int32)
-        self._count = np.zeros(self._n_buckets + 1, np.int64)
-        self._count[self._empty] = self.capacity
-        # window mass per node: level 0 per block, level l per FAN^l blocks, padded to whole parents
-        sizes = [n_blocks]
-        while sizes[-1] > TOP:
-            sizes.append(-(-sizes[-1] // FAN))
-        self._mass = [np.zeros(sizes[l + 1] * FAN if l + 1 < len(sizes) else sizes[l]) for l in range(len(sizes))]
-        # per block and bucket, block-major: a row's old and new bucket share cache lines
-        self._bucket_mass = np.zeros((len(self._mass[0]), self._n_buckets + 1))
-        self._window_level = self._R if self.windowed else 0  # the bucket index the window mass is at
-        # PER weights' normaliser needs the window's minimum priority: per bucket and block, exact.
-        self._block_min = np.full((self._n_buckets + 1, n_blocks), np.inf) if beta0 is not None else None
-        self._bucket_min = np.full(self._n_buckets + 1, np.inf) if beta0 is not None else None
-
+        self._slot = np.zeros(self.capacity, np.int32)  # scratch for de-duplicating a batch, see _distinct
+        self.ladder = Ladder(self.zeta_target, self.kappa)
+        self.index = INDEXES[index](self.capacity, self.ladder if self.windowed else None, self.drift,
+                                    beta0 is not None)
         # ReF-ER's far-policy flag per row and agent, refreshed when the row is sampled (new rows
         # are near-policy), so the buffer-wide far fraction is a count, not a pass over the buffer.
         # Choice: a flag keeps the c_max of its row's last sampling; it is not re-judged as c_max shrinks.
@@ -344,80 +685,20 @@ class ReplayBuffer:
         """The number of rows stored."""
         return self.size
 
-    # --- the ladder -----------------------------------------------------------------------------
-
-    def _zeta_of(self, rung):
-        i = rung + self._R
-        return float(self.ladder[i]) if 0 <= i < len(self.ladder) else self.zeta_target * self.kappa ** rung
+    @property
+    def priority(self):
+        """Each row's TD priority p(tau), float32 (rows past `size` hold 0)."""
+        return self.index.priority
 
     @property
     def zeta(self):
         """The trust-region radius zeta_t (after the clamp safeguard, if on)."""
-        return self._zeta_of(self.rung)
+        return self.ladder.zeta(self.rung)
 
     @property
     def zeta_eff(self):
         """The radius the last sample's window used: zeta_t, widened by the min_window safeguard."""
-        return self._zeta_of(self._last["rung_eff"]) if self.windowed else float("inf")
-
-    def _rung_at_least(self, d):
-        """The lowest rung whose zeta is >= d."""
-        if d <= 0:
-            return -self._R
-        k = math.ceil(math.log(d / self.zeta_target) / math.log(self.kappa))
-        while self._zeta_of(k) < d:
-            k += 1
-        while self._zeta_of(k - 1) >= d:
-            k -= 1
-        return k
-
-    def _on_ladder(self, level):
-        return 0 <= level < len(self.ladder) if self.windowed else level == 0
-
-    # --- input checks ---------------------------------------------------------------------------
-
-    def _rows(self, name, x, width, n):
-        a = np.asarray(x, np.float32)
-        if a.shape != (n, width) and not (n == 1 and a.shape == (width,)):
-            raise ValueError(f"{name} must have shape ({n}, {width}); got {a.shape}")
-        _check_finite(name, a)
-        return a.reshape(n, width)
-
-    def _agents(self, name, xs, dims, n, check=True, dtype=np.float32):
-        """Check a per-agent list of (n, dims[i]) arrays (and, with check, that they are finite);
-        return them side by side, (n, sum dims)."""
-        if not isinstance(xs, (list, tuple)) or len(xs) != self.n_agents:
-            got = f"{type(xs).__name__} of length {len(xs)}" if hasattr(xs, "__len__") else type(xs).__name__
-            raise ValueError(f"{name} must be a list of {self.n_agents} per-agent arrays; got {got}")
-        xs = [np.asarray(x) for x in xs]
-        for i, (x, d) in enumerate(zip(xs, dims)):
-            if x.shape != (n, d) and not (n == 1 and x.shape == (d,)):
-                raise ValueError(f"{name}[{i}] must have shape ({n}, {d}); got {x.shape}")
-        side_by_side = np.concatenate([x.reshape(n, d) for x, d in zip(xs, dims)], axis=1, dtype=dtype)
-        if check:
-            _check_finite(name, side_by_side)
-        return side_by_side
-
-    def _snapshot(self, name, psi, n, keys, check=True, dtype=np.float32):
-        """Check a per-agent list of snapshot dicts; return {key: (n, sum act_dims)}."""
-        if not isinstance(psi, (list, tuple)) or len(psi) != self.n_agents:
-            raise ValueError(f"{name} must be a list of {self.n_agents} per-agent dicts")
-        for i, p in enumerate(psi):
-            missing = [k for k in keys if not isinstance(p, dict) or k not in p]
-            if missing:
-                raise ValueError(f"{name}[{i}] must be a dict with keys {list(keys)} for kind "
-                                 f"{self.kind!r}; missing {missing}")
-        return {k: self._agents(f"{name}[.][{k!r}]", [p[k] for p in psi], self.act_dims, n, check, dtype)
-                for k in keys}
-
-    def _check_idx(self, idx):
-        idx = np.asarray(idx)
-        if idx.ndim != 1 or not (idx.dtype.kind in "iu" or idx.size == 0):
-            raise ValueError(f"idx must be a 1-d integer array; got {idx.dtype} of shape {idx.shape}")
-        if idx.size and (idx.min() < 0 or idx.max() >= self.size):
-            raise ValueError(f"idx must lie in [0, {self.size}) (the rows stored); "
-                             f"got values in [{idx.min()}, {idx.max()}]")
-        return idx.astype(np.int64, copy=False)
+        return self.ladder.zeta(self._last["rung_eff"]) if self.windowed else float("inf")
 
     # --- writing --------------------------------------------------------------------------------
 
@@ -441,13 +722,14 @@ class ReplayBuffer:
             raise ValueError(f"terminated must be {n} booleans (0/1); got {term!r:.80}")
         row = np.empty((n, self.record.shape[1]), np.float32)
         f = self._field
-        row[:, f["state"]] = self._rows("state", state, self.state_dim, n)
-        row[:, f["next_state"]] = self._rows("next_state", next_state, self.state_dim, n)
-        row[:, f["rew"]] = self._rows("rew", rew, self.n_agents, n)
+        row[:, f["state"]] = _rows("state", state, self.state_dim, n)
+        row[:, f["next_state"]] = _rows("next_state", next_state, self.state_dim, n)
+        row[:, f["rew"]] = _rows("rew", rew, self.n_agents, n)
         row[:, f["terminated"]] = term.reshape(n, 1)
-        for name, xs in (("obs", obs), ("next_obs", next_obs), ("act", act)):
-            row[:, f[name]] = self._agents(name, xs, self._agent_cols[name], n)
-        for key, x in self._snapshot("psi", psi, n, POLICY_KINDS[self.kind][0]).items():
+        for name, xs, dims in (("obs", obs, self.obs_dims), ("next_obs", next_obs, self.obs_dims),
+                               ("act", act, self.act_dims)):
+            row[:, f[name]] = _side_by_side(name, xs, dims, n)
+        for key, x in _snapshot("psi", psi, self.act_dims, n, POLICY_KINDS[self.kind][0], self.kind).items():
             row[:, f[key]] = x
 
         rows = (self.ptr + np.arange(n)) % self.capacity
@@ -455,9 +737,8 @@ class ReplayBuffer:
         if self.far is not None:
             self._far_count -= self.far[rows].sum(axis=0)
             self.far[rows] = False
-        # drift 0 is in the lowest bucket
-        self._set(rows, np.zeros(n, np.int8), np.full(n, self.max_priority if self.prioritized else 1.0))
         self.drift[rows] = 0.0
+        self.index.set(rows, np.full(n, self.max_priority if self.prioritized else 1.0))
         self.drift_at[rows] = self.n_updates
         self.added_at[rows] = self.n_added + np.arange(n)
         self.n_added += n
@@ -465,53 +746,13 @@ class ReplayBuffer:
         self.size = min(self.size + n, self.capacity)
         return rows
 
-    def _add_mass(self, blocks, delta):
-        """Add delta (m,) of window mass to blocks (m,) and their ancestors (duplicates add up)."""
-        for mass in self._mass:
-            np.add.at(mass, blocks, delta)
-            blocks = blocks // FAN
-
-    def _set(self, rows, bucket, priority):
-        """Give unique rows (m,) drift bucket (m,) and priority (m,), keeping every sum in step.
-
-        The sums are updated incrementally in float64; a draw that rounding sends to a row outside
-        the window is redrawn (see _sample_fast), so the sampling distribution stays exact.
-        """
-        priority = priority.astype(np.float32)  # the sums add exactly the values stored
-        old_bucket, old_p = self.bucket[rows], self.priority[rows].astype(np.float64)
-        new_p, blocks = priority.astype(np.float64), rows // FAN
-        # (block, bucket) as one flat index: NumPy's 1-d add.at is several times faster than 2-d
-        cell, flat = blocks * self._bucket_mass.shape[1], self._bucket_mass.reshape(-1)
-        np.add.at(flat, cell + old_bucket, -old_p)
-        np.add.at(flat, cell + bucket, new_p)
-        np.add.at(self._count, old_bucket, -1)
-        np.add.at(self._count, bucket, 1)
-        level = self._window_level
-        self._add_mass(blocks, new_p * (bucket <= level) - old_p * (old_bucket <= level))
-        self.bucket[rows], self.priority[rows] = bucket, priority
-        if self._block_min is not None:
-            self._refresh_min(np.concatenate([old_bucket, bucket]), np.concatenate([blocks, blocks]))
-
-    def _refresh_min(self, buckets, blocks):
-        """Recompute the minimum priority of the touched (bucket, block) pairs and buckets."""
-        rows = blocks[:, None] * FAN + np.arange(FAN)
-        inside = self.bucket[rows] == buckets[:, None]
-        self._block_min[buckets, blocks] = np.where(inside, self.priority[rows], np.inf).min(axis=1)
-        used = max(self._used_blocks(), int(blocks.max()) + 1)  # add() calls this before size grows
-        for b in np.unique(buckets):  # the few buckets touched, not rows; only blocks that hold rows
-            self._bucket_min[b] = self._block_min[b, :used].min()
-
-    def _used_blocks(self):
-        """Blocks that hold stored rows: the rest have zero mass and no rows."""
-        return -(-self.size // FAN)
-
     def update(self, idx, td_error=None, psi_new=None):
         """After a learner update on the sampled rows idx (B,): set their TD priority from
         td_error (B,) >= 0, the joint |delta|, and their drift against psi_new, the current
         policy's snapshot of them (per-agent dicts of (B, A_i): mean and log_std, or mu).
         Either may be None. Returns the fresh drift (B,) float32, or None without psi_new.
         """
-        idx = self._check_idx(idx)
+        idx = _check_idx(idx, self.size)
         if td_error is not None:
             td = np.asarray(td_error, np.float64)
             if td.shape != idx.shape:
@@ -522,8 +763,8 @@ class ReplayBuffer:
                                  "it contains NaN, inf or a negative value")
         drift = None
         if psi_new is not None:
-            new = self._snapshot("psi_new", psi_new, len(idx), POLICY_KINDS[self.kind][1],
-                                 check=False, dtype=np.float64)
+            new = _snapshot("psi_new", psi_new, self.act_dims, len(idx), POLICY_KINDS[self.kind][1], self.kind,
+                            check=False, dtype=np.float64)
             with np.errstate(invalid="ignore", over="ignore"):  # bad input is reported just below
                 drift = self._drift(idx, new).astype(np.float32)
             # NaN or inf anywhere in psi_new makes its rows' drift NaN or inf: one check on (B,), not
@@ -531,25 +772,19 @@ class ReplayBuffer:
             if not np.isfinite(drift).all():
                 raise ValueError("psi_new contains NaN or inf (or values so extreme that the KL "
                                  "overflows): no drift was written")
-            self.drift[idx] = drift  # a row drawn twice gets the same drift: same snapshot, same policy
-            self.drift_at[idx] = self.n_updates
         new_priority, new_bucket = td_error is not None and self.prioritized, psi_new is not None and self.windowed
-        if not (new_priority or new_bucket):  # nothing the sampler reads has changed
-            return drift
-        rows, where = self._distinct(idx)  # a row drawn twice keeps its last TD error
-        if new_priority:
+        rows, where = self._distinct(idx) if new_priority or new_bucket else (None, None)
+        if new_priority:  # a row drawn twice keeps its last TD error
             priority = td_priority(td[where], self.alpha, self.eps)
             if priority.max() > _HUGE:
                 raise ValueError(f"td_error up to {td.max():.3g} with alpha={self.alpha} gives a priority "
                                  "beyond float32's range: nothing was written")
             self.max_priority = max(self.max_priority, float(priority.max()))
-        else:
-            priority = self.priority[rows]
-        if new_bucket:
-            bucket = np.searchsorted(self.ladder, drift[where]).astype(np.int8)
-        else:
-            bucket = self.bucket[rows]
-        self._set(rows, bucket, priority)
+        if drift is not None:
+            self.drift[idx] = drift  # a row drawn twice gets the same drift: same snapshot, same policy
+            self.drift_at[idx] = self.n_updates
+        if new_priority or new_bucket:  # otherwise nothing the sampler reads has changed
+            self.index.set(rows, priority if new_priority else self.priority[rows])
         return drift
 
     def _distinct(self, idx):
@@ -565,9 +800,18 @@ class ReplayBuffer:
         """update(idx, td_error=td_error): idx (B,) rows sampled, td_error (B,) >= 0 their |delta|."""
         self.update(idx, td_error=td_error)
 
+    def update_drift(self, idx, psi_new):
+        """update(idx, psi_new=psi_new): recompute rows' drift; returns the fresh drift (B,)."""
+        return self.update(idx, psi_new=psi_new)
+
     def _drift(self, idx, new):
-        """C(tau) of rows idx against new {key: (n, sum act_dims)}: all agents in one pass. (n,)"""
-        # only the snapshot, a fraction of the row; float64 once, so no ufunc below casts
+        """C(tau) of rows idx against new {key: (n, sum act_dims)} float64: (n,)."""
+        if self.index_kind == "flat":  # Algorithm 1 as written: per agent, then the mean over agents
+            keys, cuts = POLICY_KINDS[self.kind][1], self._act_starts[1:]
+            old = [{k: self.record[idx, self._agent_slices[k][i]] for k in keys} for i in range(self.n_agents)]
+            new = [dict(zip(keys, parts)) for parts in zip(*(np.split(new[k], cuts, axis=1) for k in keys))]
+            return policy_drift(old, new, self.kind)
+        # all agents in one pass: only the snapshot columns, float64 once, so no ufunc below casts
         old = self.record[idx, self._psi_columns].astype(np.float64)
         f = self._psi_in_columns
         if self.kind == "gaussian":
@@ -579,15 +823,11 @@ class ReplayBuffer:
         per_agent = np.sqrt(np.add.reduceat(diff * diff, self._act_starts, axis=1))
         return per_agent.sum(axis=1) * (1.0 / self.n_agents)
 
-    def update_drift(self, idx, psi_new):
-        """update(idx, psi_new=psi_new): recompute rows' drift; returns the fresh drift (B,)."""
-        return self.update(idx, psi_new=psi_new)
-
     def set_far(self, idx, far):
         """ReF-ER: store rows' far-policy flags far (B, N) bool, as classified when sampled."""
         if self.far is None:
             raise ValueError(f"set_far is for strategy 'refer'; this buffer's is {self.strategy!r}")
-        idx = self._check_idx(idx)
+        idx = _check_idx(idx, self.size)
         far = np.asarray(far, bool)
         if far.shape != (len(idx), self.n_agents):
             raise ValueError(f"far must have shape ({len(idx)}, {self.n_agents}); got {far.shape}")
@@ -624,7 +864,7 @@ class ReplayBuffer:
             else:
                 rows = (self._refresh_cursor + np.arange(m)) % self.size
                 self._refresh_cursor = int(rows[-1] + 1) % self.size
-        rows = self._check_idx(rows)
+        rows = _check_idx(rows, self.size)
         for start in range(0, len(rows), 65536):  # chunks bound the policy's memory on huge buffers
             chunk = rows[start:start + 65536]
             obs = [self.record[chunk, sl] for sl in self._agent_slices["obs"]]
@@ -660,40 +900,11 @@ class ReplayBuffer:
         moved = adapt_radius(self.zeta, median, self.zeta_target, self.kappa)
         self.rung += (moved > self.zeta) - (moved < self.zeta)
         if self.clamp_zeta:
-            held = np.flatnonzero(self._count[:self._n_buckets])
-            low = int(held[0]) - self._R
-            high = (int(held[-1]) - self._R if held[-1] < len(self.ladder)
-                    else self._rung_at_least(float(self.drift[:self.size].max())))
+            low, high = self.index.held(self.size)
             clamped = min(max(self.rung, low), high)
             self._last["clamped"] = clamped != self.rung
             self.rung = clamped
         return self.zeta
-
-    def _effective_rung(self, min_window):
-        """The rung the window is built at: zeta_t's, widened until it holds min_window rows."""
-        m = min(min_window, self.size)
-        if m == 0:
-            return self.rung
-        i = self.rung + self._R
-        if 0 <= i < len(self.ladder):
-            held = np.cumsum(self._count[:len(self.ladder)])  # rows in the window at each rung
-            if held[i] >= m:
-                return self.rung
-            j = int(np.searchsorted(held, m))  # the first rung whose window holds m rows
-            if j < len(self.ladder):
-                return j - self._R
-        drift = self.drift[:self.size]  # off the ladder: count exactly
-        if np.count_nonzero(consistency_window(drift, self.zeta)) >= m:
-            return self.rung
-        return max(self.rung, self._rung_at_least(float(np.partition(drift, m - 1)[m - 1])))
-
-    def _window_size(self, rung):
-        if not self.windowed:
-            return self.size
-        i = rung + self._R
-        if 0 <= i < len(self.ladder):
-            return int(self._count[:i + 1].sum())
-        return int(np.count_nonzero(consistency_window(self.drift[:self.size], self._zeta_of(rung))))
 
     # --- sampling -------------------------------------------------------------------------------
 
@@ -707,18 +918,14 @@ class ReplayBuffer:
         if not self.prioritized and not self.windowed:
             idx = self.rng.integers(0, self.size, batch_size)
         else:
-            level = 0  # the bucket index of the window: `per` has one bucket
-            if self.windowed:
-                self._last["rung_eff"] = self._effective_rung(batch_size if self.min_window is None
-                                                              else self.min_window)
-                level = self._last["rung_eff"] + self._R
-            if self._on_ladder(level):
-                idx = self._sample_fast(batch_size, level)
-            else:  # zeta off the ladder (safeguards off): the reference functions, exactly
-                window = consistency_window(self.drift[:self.size], self.zeta_eff)
-                idx = sample_indices(self.priority[:self.size], window, batch_size, self.rng)
-            if self.beta0 is not None:
-                weights = self._per_weights(idx, level)
+            if self.windowed:  # the min_window safeguard widens the window to hold that many rows
+                m = min(batch_size if self.min_window is None else self.min_window, self.size)
+                self._last["rung_eff"] = self.index.rung_holding(m, self.rung, self.size) if m else self.rung
+            rung = self._last["rung_eff"]
+            idx = self.index.sample(rung, self.size, batch_size, self.rng)
+            if self.beta0 is not None:  # w = (N P)^-beta / max w = (p_min / p)^beta over the window
+                p_min = self.index.min_priority(rung, self.size)
+                weights = ((p_min / self.priority[idx]) ** self.beta()).astype(np.float32)
         rec = self.record.take(idx, axis=0)
         # what the window saw: how old the batch is, and how stale the drift it was chosen by
         added_at, drift_at = self._stamps.take(idx, axis=0).sum(axis=0) / batch_size
@@ -732,65 +939,16 @@ class ReplayBuffer:
                      state=rec[:, f["state"]], next_state=rec[:, f["next_state"]],
                      terminated=rec[:, f["terminated"].start], psi=psi, idx=idx, weights=weights)
 
-    def _move_window(self, level):
-        """Put the window mass at bucket index `level`: add or drop whole buckets' block sums."""
-        if level > self._window_level:
-            self._mass[0] += self._bucket_mass[:, self._window_level + 1:level + 1].sum(axis=1)
-        else:
-            self._mass[0] -= self._bucket_mass[:, level + 1:self._window_level + 1].sum(axis=1)
-            np.maximum(self._mass[0], 0.0, out=self._mass[0])  # rounding residue below 0
-        for below, above in zip(self._mass, self._mass[1:]):  # parents summed afresh: no residue
-            n = len(below) // FAN
-            above[:n] = below.reshape(n, FAN).sum(axis=1)
-        self._window_level = level
-
-    def _sample_fast(self, batch_size, level):
-        """Draw rows with P proportional to priority over buckets <= level, top node to row."""
-        if self._window_level != level:
-            self._move_window(level)
-        if not self._count[:level + 1].any():
-            raise ValueError(f"the window at zeta={self._zeta_of(level - self._R):.3g} is empty "
-                             "(min_window and clamp_zeta are off): nothing to sample")
-        top = self._mass[-1]
-        below = np.cumsum(top)
-        if not below[-1] > 0:
-            raise ValueError("the window holds no row with positive priority: nothing to sample")
-        u = self.rng.random(batch_size) * below[-1]
-        node = np.minimum(np.searchsorted(below, u, side="right"), len(top) - 1)
-        u -= below[node] - top[node]
-        for mass in self._mass[-2::-1]:  # a node's children are one contiguous run of FAN: one take
-            child, u = _choose(mass.reshape(-1, FAN).take(node, axis=0), u)
-            node = node * FAN + child
-        weights = self.priority.reshape(-1, FAN).take(node, axis=0).astype(np.float64)
-        if self._count[level + 1:self._empty].any():  # some stored rows lie outside the window
-            weights *= self.bucket.reshape(-1, FAN).take(node, axis=0) <= level
-        child, u = _choose(weights, u)
-        idx = node * FAN + child
-        # Rounding (or a node whose window mass is only a rounding residue) can land a draw on a
-        # row outside the window; redrawing those keeps the distribution exact.
-        missed = weights[np.arange(batch_size), child] <= 0
-        if missed.any():
-            idx[missed] = self._sample_fast(int(missed.sum()), level)
-        return idx
-
     def beta(self):
         """The PER exponent now: beta0 annealed linearly to 1 over beta_steps samples."""
         return self.beta0 + (1.0 - self.beta0) * min(1.0, self.n_updates / self.beta_steps)
-
-    def _per_weights(self, idx, level):
-        """w = (N P)^-beta / max w = (p_min / p)^beta, with N, P and p_min over the window."""
-        if self._on_ladder(level):
-            p_min = self._bucket_min[:level + 1].min()
-        else:
-            p_min = self.priority[:self.size][consistency_window(self.drift[:self.size], self.zeta_eff)].min()
-        return ((p_min / self.priority[idx]) ** self.beta()).astype(np.float32)
 
     # --- logging and checkpoints ----------------------------------------------------------------
 
     def stats(self):
         """A dict for logging: the controller, the window, drift, replay age, drift staleness."""
         nan = float("nan")
-        window = self._window_size(self._last["rung_eff"])
+        window = self.index.count(self._last["rung_eff"], self.size) if self.windowed else self.size
         stale = self.n_updates - self.drift_at[:self.size]
         out = dict(size=self.size, zeta=self.zeta if self.windowed else nan,
                    zeta_eff=self.zeta_eff if self.windowed else nan,
@@ -804,31 +962,18 @@ class ReplayBuffer:
                        widened=self._last["rung_eff"] != self.rung)
         return out
 
-    def _config(self):
-        return dict(obs_dims=self.obs_dims, act_dims=self.act_dims, state_dim=self.state_dim,
-                    capacity=self.capacity, kind=self.kind, strategy=self.strategy,
-                    zeta_target=self.zeta_target, kappa=self.kappa, alpha=self.alpha, eps=self.eps,
-                    beta0=self.beta0, beta_steps=self.beta_steps, min_window=self.min_window,
-                    clamp_zeta=self.clamp_zeta, refresh_rows=self.refresh_rows, refresh_every=self.refresh_every,
-                    median_rows=self.median_rows)
-
-    _SCALARS = ("size", "ptr", "n_added", "n_updates", "max_priority", "rung", "_refresh_cursor", "_refresh_calls",
-                "_window_level")
+    _SCALARS = ("size", "ptr", "n_added", "n_updates", "max_priority", "rung", "_refresh_cursor", "_refresh_calls")
 
     def save(self, path):
         """Write the whole state to one .npz, atomically: a crash mid-write leaves the old file."""
-        # only what the stored rows occupy: blocks past them hold zero mass, so a file's size follows
-        # the rows stored, not the capacity
-        n, used = self.size, self._used_blocks()
+        n = self.size
         arrays = dict(record=self.record[:n], drift=self.drift[:n], added_at=self.added_at[:n],
-                      drift_at=self.drift_at[:n], priority=self.priority[:n], bucket=self.bucket[:n],
-                      count=self._count, bucket_mass=self._bucket_mass[:used])
-        arrays.update({f"mass{l}": m[:-(-used // FAN ** l)] for l, m in enumerate(self._mass)})
-        if self._block_min is not None:
-            arrays.update(block_min=self._block_min[:, :used], bucket_min=self._bucket_min)
+                      drift_at=self.drift_at[:n], **self.index.arrays(n))
         if self.far is not None:
             arrays.update(far=self.far[:n], far_count=self._far_count)
-        meta = dict(config=self._config(), scalars={k: getattr(self, k) for k in self._SCALARS},
+        settings = [p for p in inspect.signature(ReplayBuffer).parameters if p != "seed"]
+        meta = dict(config={k: getattr(self, "index_kind" if k == "index" else k) for k in settings},
+                    scalars={k: getattr(self, k) for k in self._SCALARS},
                     last=self._last, bit_generator=type(self.rng.bit_generator).__name__,
                     rng=self.rng.bit_generator.state)
         tmp = f"{path}.tmp"
@@ -841,20 +986,17 @@ class ReplayBuffer:
         """Rebuild a buffer written by save(); sampling continues exactly where it stopped."""
         with np.load(path, allow_pickle=False) as f:
             meta = json.loads(str(f["meta"]))
+            missing = {p for p in inspect.signature(cls).parameters if p != "seed"} - set(meta["config"])
+            if missing:
+                raise ValueError(f"{path} was written by another version of pcper.py: its settings lack "
+                                 f"{sorted(missing)}")
             rng = np.random.Generator(getattr(np.random, meta["bit_generator"])())
             rng.bit_generator.state = meta["rng"]
-            buf = cls(**{"refresh_every": 1, **meta["config"]}, seed=rng)  # files from before refresh_every: 1
+            buf = cls(**meta["config"], seed=rng)
             n = meta["scalars"]["size"]
-            for name in ("record", "drift", "added_at", "drift_at", "priority", "bucket"):
+            for name in ("record", "drift", "added_at", "drift_at"):
                 getattr(buf, name)[:n] = f[name]
-            buf._count[:] = f["count"]
-            buf._bucket_mass[:len(f["bucket_mass"])] = f["bucket_mass"]
-            for l, m in enumerate(buf._mass):
-                saved = f[f"mass{l}"]
-                m[:len(saved)] = saved
-            if buf._block_min is not None:
-                block_min = f["block_min"]
-                buf._block_min[:, :block_min.shape[1]], buf._bucket_min[:] = block_min, f["bucket_min"]
+            buf.index.restore(f, n)
             if buf.far is not None:
                 buf.far[:n], buf._far_count[:] = f["far"], f["far_count"]
         for k, v in meta["scalars"].items():
@@ -864,7 +1006,5 @@ class ReplayBuffer:
 
     def nbytes(self):
         """Bytes held by the buffer's arrays (the float32 `record` is the raw payload)."""
-        arrays = [self.record, self.priority, self.bucket, self.drift, self._stamps, self._slot,
-                  self._count, self._bucket_mass, *self._mass]
-        arrays += [a for a in (self._block_min, self.far) if a is not None]
-        return sum(a.nbytes for a in arrays)
+        arrays = [self.record, self.drift, self._stamps, self._slot, self._far_count]
+        return sum(a.nbytes for a in arrays) + self.index.nbytes() + (self.far.nbytes if self.far is not None else 0)

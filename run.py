@@ -27,9 +27,10 @@ import time
 import numpy as np
 import torch
 
+import report
 from envs import OPTION_RANGES, TASKS, make_env
 from masac import MASAC
-from pcper import STRATEGIES, ReplayBuffer
+from pcper import INDEXES, STRATEGIES, ReplayBuffer
 
 # what --resume may be given: how far and how the run goes on, never what it is (config.json holds that)
 RESUME_FLAGS = ("--steps", "--stop-at", "--checkpoint-minutes", "--no-progress")
@@ -133,6 +134,8 @@ def build_parser():
       help="pc, pcper: recompute refresh-rows x refresh-every rows' drift every this many updates (1 with "
            "--refresh-rows all is Algorithm 1 exactly)")
     a("--median-rows", type=positive(int), default=4096, help="rows the controller's median is taken over")
+    a("--index", choices=list(INDEXES), default="ladder",
+      help="the buffer's sampling index: ladder (fast) or flat (Algorithm 1 as written, O(buffer) per sample)")
     a("--is-clip", type=positive(float), default=None, help="IS: truncate the weights at this value (default: no truncation)")
     a("--is-no-normalize", dest="is_normalize", action="store_false", help="IS: do not self-normalise the weights over the batch")
     a("--refer-c", type=positive(float), default=4.0, help="ReF-ER: C in c_max(t) = 1 + C / (1 + A t)")
@@ -278,7 +281,7 @@ class Run:
                                    beta_steps=max(1, args.steps - args.learning_starts), min_window=args.min_window,
                                    clamp_zeta=args.clamp_zeta, refresh_rows=args.refresh_rows,
                                    refresh_every=args.refresh_every,
-                                   median_rows=args.median_rows, seed=args.seed)
+                                   median_rows=args.median_rows, index=args.index, seed=args.seed)
         self.step, self.episode, self.episode_actions = 0, 0, []
         self.episode_return = np.zeros(e.n_agents)
         self.finished = []  # per-agent returns of episodes finished since the last row
@@ -354,7 +357,7 @@ class Run:
         self.saved_at = time.monotonic()
         while self.step < stop and not self.stop_requested:
             # act with the current policy and store what it did, with the snapshot that did it;
-            # before learning starts this is the initial actors (SPEC.md section 6)
+            # before learning starts this is the initial actors (the README's "Departures")
             actions, psi = learner.act(self.obs)
             next_obs, next_state, rew, terminated, truncated = self.env.step(actions)
             # next_obs is the real final observation when the episode ends, truncated or not
@@ -500,205 +503,6 @@ def seed_list(text):
     return seeds
 
 
-# --- reporting: Table I, Fig. 2, Fig. 3 and the controller's diagnostics --------------------------
-
-# Table I of the paper (MASAC base; mean ± std over seeds), SPEC.md section 8
-PAPER = {
-    "pusher": {"pcper": "-30.4 ± 5.5", "refer": "-34.9 ± 6.1", "is": "-35.6 ± 6", "uniform": "43 ± 9.1 (sign missing)"},
-    "halfcheetah": {"pcper": "4900 ± 711", "refer": "4200 ± 809", "is": "3600 ± 721", "uniform": "2750 ± 783"},
-    "hopper": {"pcper": "882 ± 130", "refer": "742 ± 300", "is": "695 ± 200", "uniform": "390 ± 250"},
-    "spread": {"pcper": "-8.4 ± 2.1", "refer": "-10.1 ± 2.4", "is": "-12.3 ± 2.3", "uniform": "-14.4 ± 4"},
-    "multiwalker": {"pcper": "221 ± 16", "refer": "205 ± 40", "is": "201 ± 43", "uniform": "168 ± 51"},
-}
-# the aggregation over agents that the paper's figures fit (SPEC.md section 8)
-AGGREGATION = {"spread": "mean", "multiwalker": "sum", "halfcheetah": "mean", "hopper": "mean", "pusher": "mean"}
-BASELINES = ("uniform", "is", "refer")  # what PC-PER is compared with in Table I
-LAST_EVALS = 5  # "final" return: the mean of each run's last 5 evaluations after learning starts
-
-
-def load_runs(runs_dir):
-    """Every run folder under runs_dir (any depth) with config.json and progress.csv."""
-    runs = []
-    for root, _, files in sorted(os.walk(runs_dir)):
-        if "config.json" not in files or "progress.csv" not in files:
-            continue
-        with open(os.path.join(root, "config.json")) as f:
-            config = json.load(f)
-        with open(os.path.join(root, "progress.csv"), newline="") as f:
-            rows = list(csv.DictReader(f))
-        runs.append(dict(dir=root, env=config["env"], replay=config["replay"], seed=config["seed"],
-                         steps=config["steps"], learning_starts=config.get("learning_starts", 0), rows=rows))
-    return runs
-
-
-def evaluations(run, aggregation):
-    """The run's evaluations: steps (k,) and returns (k,), one per distinct eval_step."""
-    seen = {}
-    for r in run["rows"]:
-        if r["eval_step"]:
-            seen[int(r["eval_step"])] = float(r[f"eval_return_{aggregation}"])
-    steps = sorted(seen)
-    return np.array(steps), np.array([seen[s] for s in steps])
-
-
-def final_return(run, aggregation, last=LAST_EVALS):
-    """The mean of the run's last `last` evaluations among those after learning started."""
-    steps, returns = evaluations(run, aggregation)
-    returns = returns[steps > run["learning_starts"]][-last:]
-    return float(returns.mean()) if len(returns) else float("nan")
-
-
-def improvement(ours, best):
-    """Relative improvement of ours over best, as a fraction of |best| (positive: ours is higher)."""
-    return (ours - best) / abs(best)
-
-
-def bootstrap_interval(a, b, resamples=10_000, level=0.95, seed=0):
-    """Percentile bootstrap interval of mean(a) - mean(b), resampling each group with replacement."""
-    rng = np.random.default_rng(seed)
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    diffs = (rng.choice(a, (resamples, len(a))).mean(1) - rng.choice(b, (resamples, len(b))).mean(1))
-    return tuple(np.quantile(diffs, [(1 - level) / 2, (1 + level) / 2]))
-
-
-def summarize(runs):
-    """{env: {replay: final returns of its seeds}}, with the env's aggregation over agents."""
-    table = {}
-    for run in runs:
-        table.setdefault(run["env"], {}).setdefault(run["replay"], []).append(
-            final_return(run, AGGREGATION[run["env"]]))
-    return table
-
-
-def table_markdown(runs):
-    """Table I's layout from measured runs, with the paper's figures and PC-PER's improvement."""
-    table = summarize(runs)
-    strategies = [s for s in STRATEGIES if any(s in t for t in table.values())]
-    budgets = {env: sorted({r["steps"] for r in runs if r["env"] == env}) for env in table}
-    averaged = sorted({min(LAST_EVALS, int((evaluations(r, "mean")[0] > r["learning_starts"]).sum())) for r in runs})
-    lines = [f"Final evaluation return: per run, the mean of its last {LAST_EVALS} evaluations of the "
-             f"deterministic policy after learning starts (fewer where a run has fewer; here "
-             f"{'/'.join(map(str, averaged))}); then "
-             "mean ± std over seeds (n seeds; no std for n = 1). Aggregation over agents as in "
-             "SPEC.md §8: the mean for spread and the MaMuJoCo tasks, the sum for multiwalker.", "",
-             "| task | budget | agents | " + " | ".join(strategies) + " |",
-             "|---|---|---|" + "---|" * len(strategies)]
-    gains = []
-    for env, by_replay in table.items():
-        cells = []
-        for s in strategies:
-            v = np.array(by_replay.get(s, []))
-            if len(v) > 1:
-                cell = f"{v.mean():.2f} ± {v.std(ddof=1):.2f} (n={len(v)})"
-            else:
-                cell = f"{v[0]:.2f} (n=1)" if len(v) else "–"
-            if s in PAPER.get(env, {}):
-                cell += f"<br>paper: {PAPER[env][s]}"
-            cells.append(cell)
-        lines.append(f"| {env} | {'/'.join(str(b) for b in budgets[env])} | {AGGREGATION[env]} | " + " | ".join(cells) + " |")
-    lines += ["", "PC-PER against the strongest baseline (uniform, IS, ReF-ER) per task; the interval is a 95% "
-              "percentile bootstrap of the difference of means over seeds:", ""]
-    for env, by_replay in table.items():
-        present = [b for b in BASELINES if by_replay.get(b)]
-        if "pcper" not in by_replay or not present:
-            lines.append(f"- {env}: no comparison (it needs pcper and at least one of {', '.join(BASELINES)})")
-            continue
-        best = max(present, key=lambda b: np.mean(by_replay[b]))
-        ours, theirs = np.mean(by_replay["pcper"]), np.mean(by_replay[best])
-        gain = improvement(ours, theirs)
-        gains.append(gain)
-        if min(len(by_replay["pcper"]), len(by_replay[best])) < 2:
-            note = "one seed on a side: no interval, so no evidence either way"
-        else:
-            low, high = bootstrap_interval(by_replay["pcper"], by_replay[best])
-            verdict = "a clear difference" if low > 0 or high < 0 else "within noise"
-            note = f"95% interval [{low:+.2f}, {high:+.2f}]: {verdict}"
-        lines.append(f"- {env}: PC-PER {ours:.2f} vs {best} {theirs:.2f}: {100 * gain:+.1f}% "
-                     f"(difference {ours - theirs:+.2f}, {note})")
-    if gains:
-        lines.append(f"- average improvement over the strongest baseline: {100 * np.mean(gains):+.1f}% "
-                     "(the paper reports +14.6%)")
-    return "\n".join(lines) + "\n"
-
-
-def plot_curves(runs, env, strategies, path, title):
-    """Evaluation return against steps: the mean over seeds and a ±std band, one colour per strategy."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    aggregation = AGGREGATION[env]
-    for s in strategies:
-        curves = [evaluations(r, aggregation) for r in runs if r["env"] == env and r["replay"] == s]
-        curves = [c for c in curves if len(c[0])]
-        if not curves:
-            continue
-        k = min(len(c[0]) for c in curves)  # the steps every seed reached
-        steps, returns = curves[0][0][:k], np.array([c[1][:k] for c in curves])
-        mean, std = returns.mean(0), returns.std(0)
-        color = f"C{list(STRATEGIES).index(s)}"  # a strategy keeps its colour in Fig. 2 and Fig. 3
-        ax.plot(steps, mean, label=f"{s} (n={len(curves)})", color=color)
-        ax.fill_between(steps, mean - std, mean + std, alpha=0.2, color=color)
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel(f"evaluation return ({aggregation} over agents)")
-    ax.set_title(title)
-    ax.legend()
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def plot_diagnostics(runs, env, path):
-    """PC-PER's controller over training: zeta and zeta_eff, window fraction, median drift, replay age."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    panels = [("zeta", "ζ and ζ_eff", True), ("window_frac", "window fraction", False),
-              ("median_drift", "median cached drift", True), ("replay_age", "replay age (steps)", False)]
-    fig, axes = plt.subplots(2, 2, figsize=(10, 6.5), sharex=True)
-    for ax, (column, label, log) in zip(axes.flat, panels):
-        for run in (r for r in runs if r["env"] == env and r["replay"] == "pcper"):
-            rows = [r for r in run["rows"] if r[column]]
-            steps = [int(r["step"]) for r in rows]
-            line, = ax.plot(steps, [float(r[column]) for r in rows], label=f"seed {run['seed']}")
-            if column == "zeta":
-                ax.plot(steps, [float(r["zeta_eff"]) for r in rows], ls="--", color=line.get_color())
-        ax.set_ylabel(label + (" (log)" if log else ""))
-        if log:
-            ax.set_yscale("log")
-        if column == "window_frac":
-            ax.set_ylim(0, 1.05)
-        ax.grid(alpha=0.3)
-    for ax in axes[1]:
-        ax.set_xlabel("environment steps")
-    axes[0, 0].legend(fontsize=8, title="solid ζ, dashed ζ_eff", title_fontsize=8)
-    fig.suptitle(f"PC-PER's controller on {env}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def report(runs_dir, out):
-    """Write table.md and, per task, curves, ablation and diagnostics PNGs from the runs in runs_dir."""
-    runs = load_runs(runs_dir)
-    if not runs:
-        raise SystemExit(f"report: no runs (config.json + progress.csv) under {runs_dir}")
-    os.makedirs(out, exist_ok=True)
-    with open(os.path.join(out, "table.md"), "w") as f:
-        f.write(table_markdown(runs))
-    envs = sorted({r["env"] for r in runs})
-    for env in envs:
-        suffix = "" if len(envs) == 1 else f"_{env}"
-        plot_curves(runs, env, list(STRATEGIES), os.path.join(out, f"curves{suffix}.png"),
-                    f"{env}: evaluation return (Fig. 2)")
-        plot_curves(runs, env, ["pcper", "pc", "per", "uniform"], os.path.join(out, f"ablation{suffix}.png"),
-                    f"{env}: ablation (Fig. 3)")
-        if any(r["replay"] == "pcper" and r["env"] == env for r in runs):
-            plot_diagnostics(runs, env, os.path.join(out, f"diagnostics{suffix}.png"))
-    return out
-
-
 def strip_flags(argv, names):
     """argv without the given flags and their values (as --flag VALUE or --flag=VALUE)."""
     out, skip = [], False
@@ -741,17 +545,13 @@ def find_run(args):
     return None
 
 
-# settings added after runs were made, with the value those runs had
-LEGACY = {"refresh_every": 1}
-
-
 def read_config(path):
-    """A run's config.json, with settings it predates filled in as they were then."""
+    """A run's config.json: every setting of the run."""
     with open(path) as f:
         config = json.load(f)
     if not isinstance(config, dict):
         raise ValueError(f"expected a JSON object of settings; got {type(config).__name__}")
-    return {**LEGACY, **config}
+    return config
 
 
 def write_json(path, data):
@@ -820,7 +620,7 @@ def run_grid(parser, args, argv):
     failed = [job for job, code in zip(jobs, codes) if code != 0]
     if failed:
         raise SystemExit(f"grid: {len(failed)} run(s) failed: {failed}")
-    out = report(args.runs_dir, os.path.join(args.runs_dir, "report"))
+    out = report.write_report(args.runs_dir, os.path.join(args.runs_dir, "report"))
     print(f"grid: report written to {out}", file=sys.stderr)
     return out
 
@@ -877,15 +677,7 @@ def run_on_ray(commands, address, threads):
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["report"]:
-        p = Parser(prog="run.py report", description="Table I, Fig. 2, Fig. 3 and diagnostics from measured runs")
-        p.add_argument("runs_dir", help="a folder of run folders (searched recursively)")
-        p.add_argument("--out", default=None, help="where to write (default: RUNS_DIR/report)")
-        a = p.parse_args(argv[1:])
-        if not os.path.isdir(a.runs_dir):
-            p.error(f"{a.runs_dir}: not a folder")
-        out = report(a.runs_dir, a.out or os.path.join(a.runs_dir, "report"))
-        print(f"report written to {out}", file=sys.stderr)
-        return out
+        return report.main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     if not args.resume and (len(args.replay) > 1 or args.seeds is not None):

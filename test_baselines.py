@@ -1,4 +1,4 @@
-"""The paper's baselines on the loss side (SPEC.md section 5): multi-agent importance sampling and
+"""The paper's baselines on the loss side: multi-agent importance sampling and
 multi-agent ReF-ER, checked against hand computations, torch.distributions and autograd."""
 
 import math
@@ -8,7 +8,7 @@ import pytest
 import torch
 from torch.distributions import Normal, kl_divergence
 
-from bench import random_rows
+from oracles import random_rows
 from masac import MASAC, gaussian_kl, is_weights, refer_near
 from pcper import ReplayBuffer
 

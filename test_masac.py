@@ -10,7 +10,7 @@ import torch
 from torch.distributions import Normal, TransformedDistribution
 from torch.distributions.transforms import TanhTransform
 
-from bench import PerAgentMASAC, random_rows
+from oracles import PerAgentMASAC, random_rows
 from masac import MASAC, tanh_gaussian_log_prob
 
 PUSHER = ([16, 13, 16], [3, 1, 3], 23)  # unequal sizes: the padding case
@@ -115,22 +115,21 @@ def test_stacked_learner_equals_per_agent_reference(monkeypatch, dims):
         assert (stacked.actor.weights[0][k, o:] == 0).all()
 
 
-def test_psi_and_act_agree():
+def test_psi_and_act_agree_with_the_per_agent_reference():
     learner = MASAC(*PUSHER, hidden=16)
+    reference = PerAgentMASAC(*PUSHER, hidden=16).copy_from(learner)
     rng = np.random.default_rng(4)
     obs = [rng.normal(size=(5, d)).astype(np.float32) for d in PUSHER[0]]
     actions, psi = learner.act(obs, deterministic=True)
+    snapshots = learner.snapshots(obs)  # one stacked pass, padding cut off
     for i in range(3):
-        direct = learner.psi(i, obs[i])
-        np.testing.assert_allclose(direct["mean"], psi[i]["mean"], rtol=1e-5, atol=1e-6)
-        np.testing.assert_allclose(direct["log_std"], psi[i]["log_std"], rtol=1e-5, atol=1e-6)
-        np.testing.assert_allclose(actions[i], np.tanh(psi[i]["mean"]), rtol=1e-5, atol=1e-6)
-        assert actions[i].shape == (5, PUSHER[1][i])
-    for i, snapshot in enumerate(learner.snapshots(obs)):  # one stacked pass, padding cut off
-        direct = learner.psi(i, obs[i])
-        assert snapshot.keys() == direct.keys() and snapshot["mean"].shape == (5, PUSHER[1][i])
-        np.testing.assert_allclose(snapshot["mean"], direct["mean"], rtol=1e-5, atol=1e-6)
-        np.testing.assert_allclose(snapshot["log_std"], direct["log_std"], rtol=1e-5, atol=1e-6)
+        with torch.no_grad():
+            mean, log_std = (x.numpy() for x in reference.policy(i, torch.as_tensor(obs[i])))
+        for snapshot in (psi[i], snapshots[i]):
+            assert snapshot["mean"].shape == (5, PUSHER[1][i])
+            np.testing.assert_allclose(snapshot["mean"], mean, rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(snapshot["log_std"], log_std, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(actions[i], np.tanh(mean), rtol=1e-5, atol=1e-6)
     single, _ = learner.act([o[0] for o in obs])
     assert [a.shape for a in single] == [(3,), (1,), (3,)]
     assert all((np.abs(a) <= 1).all() for a in single)
@@ -190,5 +189,4 @@ def test_log_std_is_clamped_to_the_spec_range():
     expected = [[-20.0, -10.0], [-3.0, 2.0]]  # [-20, 2]
     for i in range(2):
         np.testing.assert_array_equal(psi[i]["log_std"], np.tile(expected[i], (3, 1)))
-        np.testing.assert_array_equal(learner.psi(i, obs[i])["log_std"], np.tile(expected[i], (3, 1)))
         np.testing.assert_array_equal(learner.snapshots(obs)[i]["log_std"], np.tile(expected[i], (3, 1)))

@@ -1,4 +1,4 @@
-"""Property tests of pcper.py against the maths of the paper (Algorithm 1) and SPEC.md section 4."""
+"""Property tests of pcper.py against the maths of the paper (Algorithm 1) and the safeguards the README lists."""
 
 import math
 import os
@@ -268,7 +268,7 @@ def test_clamp_keeps_zeta_where_it_changes_the_window():
     buf = buffer_with(drift, np.ones(51), zeta_target=0.04)
     for _ in range(20):
         buf.update_radius()
-    top = buf.ladder[np.searchsorted(buf.ladder, drift.max())]  # the rung that just holds every row
+    top = buf.ladder.zetas[np.searchsorted(buf.ladder.zetas, drift.max())]  # the rung that just holds every row
     assert buf.zeta == pytest.approx(top) and buf.stats()["clamped"]
     bare = buffer_with(drift, np.ones(51), zeta_target=0.04, clamp_zeta=False)
     for _ in range(20):
@@ -474,8 +474,8 @@ def test_checkpoint_size_follows_rows_stored_not_capacity(tmp_path):
     sizes = [os.path.getsize(tmp_path / f"{c}.npz") for c in (200, 5_000_000)]
     assert sizes[1] < 1.2 * sizes[0] < 100_000  # the capacity's 48 MB of block sums are not written
     loaded = ReplayBuffer.load(tmp_path / "5000000.npz")
-    for a, b in ((huge._bucket_mass, loaded._bucket_mass), (huge._block_min, loaded._block_min),
-                 *zip(huge._mass, loaded._mass)):
+    for a, b in ((huge.index._bucket_mass, loaded.index._bucket_mass), (huge.index._block_min, loaded.index._block_min),
+                 *zip(huge.index._mass, loaded.index._mass)):
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(huge.sample(64).idx, loaded.sample(64).idx)
 
@@ -500,7 +500,7 @@ def test_priority_beyond_float32_is_rejected_and_nothing_written():
 def test_fast_sampler_with_no_positive_priority_raises_like_the_reference():
     buf = buffer_with(np.zeros(10), np.ones(10), strategy="per")
     buf.priority[:] = 0.0  # what an underflowing priority would leave: no mass anywhere
-    buf._mass[-1][:] = 0.0
+    buf.index._mass[-1][:] = 0.0
     with pytest.raises(ValueError, match="no row with positive priority"):
         buf.sample(4)
 
@@ -591,12 +591,12 @@ def test_agent_count_mismatch_in_sizes():
 def test_add_rejects_bad_batch_and_writes_nothing(field, bad, match):
     buf = ReplayBuffer([4, 2], [2, 1], 5, capacity=10, seed=0)
     buf.add(**transitions(3))
-    before = (buf.record.copy(), buf.size, buf.ptr, buf.priority.copy(), buf._count.copy())
+    before = (buf.record.copy(), buf.size, buf.ptr, buf.priority.copy(), buf.index._count.copy())
     data = transitions(6, rng=np.random.default_rng(1))
     data[field] = bad(data)
     with pytest.raises(ValueError, match=match):
         buf.add(**data)
-    after = (buf.record, buf.size, buf.ptr, buf.priority, buf._count)
+    after = (buf.record, buf.size, buf.ptr, buf.priority, buf.index._count)
     for x, y in zip(before, after):
         np.testing.assert_array_equal(x, y)
 
@@ -635,12 +635,12 @@ def test_non_finite_gaussian_psi_new_is_rejected_and_nothing_written(key, value)
     """update checks psi_new through the drift it gives: every NaN or inf must make that non-finite."""
     buf = ReplayBuffer([4, 2], [2, 1], 5, capacity=8, strategy="pcper", seed=0)
     buf.add(**transitions(6))
-    before = (buf.drift.copy(), buf.priority.copy(), buf.bucket.copy())
+    before = (buf.drift.copy(), buf.priority.copy(), buf.index.bucket.copy())
     psi_new = [dict(mean=np.zeros((6, d)), log_std=np.full((6, d), -1.0)) for d in (2, 1)]
     psi_new[1][key][4, 0] = value
     with pytest.raises(ValueError, match="psi_new contains NaN or inf"):
         buf.update(np.arange(6), td_error=np.ones(6), psi_new=psi_new)
-    for a, b in zip(before, (buf.drift, buf.priority, buf.bucket)):
+    for a, b in zip(before, (buf.drift, buf.priority, buf.index.bucket)):
         np.testing.assert_array_equal(a, b)
 
 
@@ -702,33 +702,121 @@ class BufferMachine(RuleBasedStateMachine):
         buf = self.buf
         n, cap = buf.size, buf.capacity
         drift, priority = buf.drift[:n].astype(np.float64), buf.priority[:n].astype(np.float64)
-        expected_bucket = np.searchsorted(buf.ladder, buf.drift[:n]) if buf.windowed else np.zeros(n, int)
-        np.testing.assert_array_equal(buf.bucket[:n], expected_bucket)
-        assert (buf.bucket[n:] == buf._empty).all() and (buf.priority[n:] == 0).all()
+        expected_bucket = np.searchsorted(buf.ladder.zetas, buf.drift[:n]) if buf.windowed else np.zeros(n, int)
+        np.testing.assert_array_equal(buf.index.bucket[:n], expected_bucket)
+        assert (buf.index.bucket[n:] == buf.index._empty).all() and (buf.priority[n:] == 0).all()
         assert len(buf) == n
-        np.testing.assert_array_equal(buf._count, np.bincount(buf.bucket[:cap], minlength=buf._empty + 1))
+        np.testing.assert_array_equal(buf.index._count, np.bincount(buf.index.bucket[:cap], minlength=buf.index._empty + 1))
         rows = np.arange(n)
-        mass = np.zeros_like(buf._bucket_mass)
+        mass = np.zeros_like(buf.index._bucket_mass)
         np.add.at(mass, (rows // pcper.FAN, expected_bucket), priority)
-        np.testing.assert_allclose(buf._bucket_mass, mass, rtol=1e-9, atol=1e-9)
-        inside = expected_bucket <= buf._window_level
-        window_mass = np.zeros_like(buf._mass[0])
+        np.testing.assert_allclose(buf.index._bucket_mass, mass, rtol=1e-9, atol=1e-9)
+        inside = expected_bucket <= buf.index._window_level
+        window_mass = np.zeros_like(buf.index._mass[0])
         np.add.at(window_mass, rows[inside] // pcper.FAN, priority[inside])
-        np.testing.assert_allclose(buf._mass[0], window_mass, rtol=1e-9, atol=1e-9)
-        for below, above in zip(buf._mass, buf._mass[1:]):
+        np.testing.assert_allclose(buf.index._mass[0], window_mass, rtol=1e-9, atol=1e-9)
+        for below, above in zip(buf.index._mass, buf.index._mass[1:]):
             np.testing.assert_allclose(above[:len(below) // pcper.FAN], below.reshape(-1, pcper.FAN).sum(1), rtol=1e-9)
-        if buf._block_min is not None:
-            block_min = np.full_like(buf._block_min, np.inf)
+        if buf.index._block_min is not None:
+            block_min = np.full_like(buf.index._block_min, np.inf)
             np.minimum.at(block_min, (expected_bucket, rows // pcper.FAN), priority)
-            e = buf._empty  # the unstored rows' bucket is never in a window: its minimum is not read
-            np.testing.assert_array_equal(buf._block_min[:e], block_min[:e])
-            np.testing.assert_array_equal(buf._bucket_min[:e], block_min[:e].min(axis=1))
+            e = buf.index._empty  # the unstored rows' bucket is never in a window: its minimum is not read
+            np.testing.assert_array_equal(buf.index._block_min[:e], block_min[:e])
+            np.testing.assert_array_equal(buf.index._bucket_min[:e], block_min[:e].min(axis=1))
         if buf.windowed and n:
             s = buf.stats()
             assert s["window_size"] == consistency_window(drift, s["zeta_eff"]).sum()
-            assert s["zeta"] == buf.ladder[buf.rung + buf._R] or not buf.clamp_zeta
+            assert s["zeta"] == buf.ladder.zetas[buf.rung + buf.ladder.R] or not buf.clamp_zeta
 
 
 BufferMachine.TestCase.settings = settings(max_examples=40, stateful_step_count=30, deadline=None,
                                            derandomize=True)
 test_buffer_sums_under_random_operations = BufferMachine.TestCase
+
+
+class FlatAgainstLadder(RuleBasedStateMachine):
+    """The same operations on a flat-index and a ladder-index buffer: after each, the same window,
+    the same per-row sampling probabilities (computed from each index, not sampled) and the same
+    stats(). Two agents with one action dimension each, so that both drift computations agree to
+    the last bit; rows to update are drawn by the test, so both buffers see the same ones."""
+
+    @initialize(strategy=st.sampled_from(["pcper", "pc", "per"]), per_weights=st.booleans(),
+                min_window=st.sampled_from([0, 8]), clamp=st.booleans(), seed=st.integers(0, 2 ** 16))
+    def start(self, strategy, per_weights, min_window, clamp, seed):
+        self.rng = np.random.default_rng(seed)
+        make = lambda index: ReplayBuffer([3, 2], [1, 1], 2, 150, kind="deterministic", strategy=strategy,
+                                          beta0=0.4 if per_weights else None, min_window=min_window,
+                                          clamp_zeta=clamp, refresh_rows=20, refresh_every=1, median_rows=1000,
+                                          index=index, seed=seed)
+        self.bufs = [make("flat"), make("ladder")]
+
+    @rule(n=st.integers(1, 70), scale=st.sampled_from([0.0, 1e-3, 0.1, 3.0]))
+    def add(self, n, scale):  # then drift of about `scale` for the new rows, as a refresh would give
+        data = transitions(n, (3, 2), (1, 1), 2, rng=self.rng, kind="deterministic")
+        moved = [dict(mu=p["mu"] + self.rng.normal(0, scale, (n, 1))) for p in data["psi"]]
+        for buf in self.bufs:
+            rows = buf.add(**data)
+            buf.update(rows, psi_new=moved)
+
+    @precondition(lambda self: self.bufs[0].size > 0)
+    @rule(k=st.integers(1, 40), scale=st.sampled_from([0.0, 1e-3, 0.05, 1.0, 30.0]))
+    def update(self, k, scale):
+        idx = self.rng.integers(0, self.bufs[0].size, k)
+        td = self.rng.exponential(1.0, k) * scale
+        psi_new = [dict(mu=self.bufs[0].record[idx, sl] + self.rng.normal(0, scale + 1e-9, (k, 1)))
+                   for sl in self.bufs[0]._agent_slices["mu"]]
+        for buf in self.bufs:
+            buf.update(idx, td_error=td, psi_new=psi_new)
+
+    @precondition(lambda self: self.bufs[0].size > 0)
+    @rule(scale=st.sampled_from([0.0, 0.01, 0.3, 5.0]))
+    def refresh_drift(self, scale):
+        for buf in self.bufs:
+            buf.refresh_drift(lambda agent, obs: dict(mu=scale * obs[:, :1]))
+
+    @rule()
+    def update_radius(self):
+        for buf in self.bufs:
+            buf.update_radius()
+
+    @rule(rung=st.integers(-40, 40))
+    def move_zeta(self, rung):  # anywhere on the ladder or off it, as with the safeguards off
+        for buf in self.bufs:
+            buf.rung = rung
+
+    @precondition(lambda self: self.bufs[0].size >= 8)
+    @rule(k=st.integers(1, 8))
+    def sample(self, k):
+        outcomes = []
+        for buf in self.bufs:
+            try:
+                idx = buf.sample(k).idx
+                outcomes.append(None)
+                assert (buf.index.probabilities(buf._last["rung_eff"], buf.size)[idx] > 0).all()
+            except ValueError as e:  # an empty window (min_window 0, clamp off): both must refuse
+                outcomes.append(str(e).split(":")[0])
+        assert (outcomes[0] is None) == (outcomes[1] is None), outcomes
+
+    @invariant()
+    def same_window_probabilities_and_stats(self):
+        flat, ladder = self.bufs
+        n = flat.size
+        np.testing.assert_array_equal(flat.drift[:n], ladder.drift[:n])
+        np.testing.assert_array_equal(flat.priority[:n], ladder.priority[:n])
+        if not n:
+            return
+        rung = flat._last["rung_eff"]
+        assert ladder._last["rung_eff"] == rung
+        assert flat.index.count(rung, n) == ladder.index.count(rung, n)
+        np.testing.assert_allclose(flat.index.probabilities(rung, n), ladder.index.probabilities(rung, n),
+                                   rtol=1e-9, atol=1e-15)
+        if flat.beta0 is not None:
+            assert flat.index.min_priority(rung, n) == ladder.index.min_priority(rung, n)
+        drawn = ("sample_age", "sample_drift_staleness")  # which rows were drawn differs, by design
+        a, b = ({k: v for k, v in buf.stats().items() if k not in drawn} for buf in self.bufs)
+        assert a.keys() == b.keys() and all(a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]) for k in a), (a, b)
+
+
+FlatAgainstLadder.TestCase.settings = settings(max_examples=150, stateful_step_count=50, deadline=None,
+                                               derandomize=True)
+test_flat_and_ladder_index_agree = FlatAgainstLadder.TestCase

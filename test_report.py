@@ -10,6 +10,7 @@ import sys
 import numpy as np
 import pytest
 
+import report
 import run
 from test_run import HERE, TINY, rows
 
@@ -56,25 +57,12 @@ def test_grid_resumes_runs_whose_folder_was_moved(tmp_path):
     assert rows(str(moved))[-1]["step"] == "100"
 
 
-def test_runs_from_before_a_new_setting_are_found_and_resumed(tmp_path):
-    run_dir = run.main([*TINY, "--runs-dir", str(tmp_path), "--steps", "100", "--refresh-every", "1", "--stop-at", "60"])
-    path = os.path.join(run_dir, "config.json")
-    with open(path) as f:
-        config = json.load(f)
-    del config["refresh_every"]  # as written before the setting existed (it was 1 then)
-    with open(path, "w") as f:
-        json.dump(config, f)
-    run.main([*TINY, "--runs-dir", str(tmp_path), "--steps", "100", "--refresh-every", "1", "--seeds", "1"])
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([os.path.basename(run_dir), "report"])
-    assert rows(run_dir)[-1]["step"] == "100"
-
-
 def test_a_resumed_run_with_a_longer_budget_records_it(tmp_path):
     run_dir = run.main([*TINY, "--runs-dir", str(tmp_path), "--steps", "60"])
     run.main(["--resume", run_dir, "--steps", "100", "--no-progress"])
     with open(os.path.join(run_dir, "config.json")) as f:
         assert json.load(f)["steps"] == 100
-    assert run.load_runs(str(tmp_path))[0]["steps"] == 100  # what the report's budget column reads
+    assert report.load_runs(str(tmp_path))[0]["steps"] == 100  # what the report's budget column reads
 
 
 def test_grid_with_workers_runs_processes(tmp_path):
@@ -119,9 +107,9 @@ def test_report_aggregates_last_five_evaluations_over_seeds(tmp_path):
     fake_run(tmp_path, "spread", "uniform", 0, [-20] * 6)
     fake_run(tmp_path, "spread", "uniform", 1, [-16] * 6)
     fake_run(tmp_path, "spread", "is", 0, [-25] * 6)
-    table = run.summarize(run.load_runs(tmp_path))
+    table = report.summarize(report.load_runs(tmp_path))
     assert sorted(table["spread"]["pcper"]) == [-12.0, -10.0]
-    text = run.table_markdown(run.load_runs(tmp_path))
+    text = report.table_markdown(report.load_runs(tmp_path))
     assert f"-11.00 ± {np.std([-10, -12], ddof=1):.2f} (n=2)" in text
     assert "-18.00 ± 2.83 (n=2)" in text and "paper: -8.4 ± 2.1" in text
     # PC-PER -11 against the strongest baseline, uniform at -18: (-11 - -18) / 18 = +38.9%
@@ -131,7 +119,7 @@ def test_report_aggregates_last_five_evaluations_over_seeds(tmp_path):
 def test_one_seed_gives_no_interval_and_no_std(tmp_path):
     fake_run(tmp_path, "spread", "pcper", 0, [-10] * 5)
     fake_run(tmp_path, "spread", "uniform", 0, [-12] * 5)
-    text = run.table_markdown(run.load_runs(tmp_path))
+    text = report.table_markdown(report.load_runs(tmp_path))
     assert "-10.00 (n=1)" in text and "±" not in text.split("paper")[0].split("|")[-2]
     assert "no interval" in text and "clear difference" not in text
 
@@ -139,34 +127,34 @@ def test_one_seed_gives_no_interval_and_no_std(tmp_path):
 def test_a_task_without_a_baseline_says_there_is_no_comparison(tmp_path):
     fake_run(tmp_path, "spread", "pcper", 0, [-10] * 5)
     fake_run(tmp_path, "spread", "per", 0, [-12] * 5)  # an ablation, not a baseline
-    text = run.table_markdown(run.load_runs(tmp_path))
+    text = report.table_markdown(report.load_runs(tmp_path))
     assert "- spread: no comparison" in text and "average improvement" not in text
 
 
 def test_final_return_ignores_evaluations_before_learning_starts(tmp_path):
     fake_run(tmp_path, "spread", "pcper", 0, [-40, -30, -20, -10])  # evaluations at 100..400
-    (run_dir,) = run.load_runs(tmp_path)
+    (run_dir,) = report.load_runs(tmp_path)
     run_dir["learning_starts"] = 250
-    assert run.final_return(run_dir, "mean") == -15.0  # the evaluations at 300 and 400
+    assert report.final_return(run_dir, "mean") == -15.0  # the evaluations at 300 and 400
 
 
 def test_multiwalker_uses_the_sum_over_agents(tmp_path):
     fake_run(tmp_path, "multiwalker", "pcper", 0, [10] * 5)
-    assert run.summarize(run.load_runs(tmp_path))["multiwalker"]["pcper"] == [30.0]
+    assert report.summarize(report.load_runs(tmp_path))["multiwalker"]["pcper"] == [30.0]
 
 
 def test_improvement_metric_by_hand():
-    assert run.improvement(-8.4, -10.1) == pytest.approx(1.7 / 10.1)
-    assert run.improvement(4900, 4200) == pytest.approx(700 / 4200)
-    assert run.improvement(90, 100) == pytest.approx(-0.1)
+    assert report.improvement(-8.4, -10.1) == pytest.approx(1.7 / 10.1)
+    assert report.improvement(4900, 4200) == pytest.approx(700 / 4200)
+    assert report.improvement(90, 100) == pytest.approx(-0.1)
 
 
 def test_bootstrap_interval_covers_the_true_difference():
     rng = np.random.default_rng(0)
     a, b = rng.normal(3, 1, 400), rng.normal(1, 1, 400)
-    low, high = run.bootstrap_interval(a, b)
+    low, high = report.bootstrap_interval(a, b)
     assert low < 2 < high and high - low < 0.5
-    low, high = run.bootstrap_interval([1.0, 2.0, 3.0], [1.5, 2.5, 2.0])
+    low, high = report.bootstrap_interval([1.0, 2.0, 3.0], [1.5, 2.5, 2.0])
     assert low < 0 < high  # three noisy seeds each: not a clear difference
 
 
@@ -188,9 +176,9 @@ def test_a_strategy_keeps_its_colour_in_both_figures(tmp_path, monkeypatch):
         {line.get_label(): line.get_color() for line in fig.axes[0].lines}))
     for replay in ("pcper", "uniform", "is"):
         fake_run(tmp_path, "spread", replay, 0, [-20, -15])
-    runs = run.load_runs(tmp_path)
-    run.plot_curves(runs, "spread", list(run.STRATEGIES), tmp_path / "a.png", "Fig. 2")
-    run.plot_curves(runs, "spread", ["pcper", "pc", "per", "uniform"], tmp_path / "b.png", "Fig. 3")
+    runs = report.load_runs(tmp_path)
+    report.plot_curves(runs, "spread", list(run.STRATEGIES), tmp_path / "a.png", "Fig. 2")
+    report.plot_curves(runs, "spread", ["pcper", "pc", "per", "uniform"], tmp_path / "b.png", "Fig. 3")
     fig2, fig3 = colours
     assert fig2["pcper (n=1)"] == fig3["pcper (n=1)"] and fig2["uniform (n=1)"] == fig3["uniform (n=1)"]
     assert len(set(fig2.values())) == 3

@@ -49,6 +49,14 @@ def test_smoke_every_task_and_strategy(tmp_path, env, replay):
     assert os.path.exists(os.path.join(run_dir, "checkpoint.pt"))
 
 
+def test_flat_index_trains_end_to_end(tmp_path):
+    run_dir = train(tmp_path, "--steps", "100", "--replay", "pcper", "--index", "flat")
+    last = rows(run_dir)[-1]
+    assert 0 < float(last["window_frac"]) <= 1 and np.isfinite(float(last["critic_loss"]))
+    with open(os.path.join(run_dir, "config.json")) as f:
+        assert json.load(f)["index"] == "flat"
+
+
 def test_spread_settings_and_paper_defaults():
     e = envs.make_env("spread")
     assert (e.n_agents, e.obs_dims, e.act_dims, e.state_dim) == (3, [18] * 3, [5] * 3, 54)
@@ -132,7 +140,7 @@ def test_strict_window_drops_exactly_the_rows_whose_fresh_drift_leaves_the_windo
     buf.update(np.arange(n), psi_new=stored)
     now = pcper.policy_drift(stored, r.learner.snapshots([buf.record[:n, sl] for sl in buf._agent_slices["obs"]]),
                              "gaussian")
-    buf.rung = buf._rung_at_least(float(np.median(now))) + 1  # learn()'s controller step takes one rung off
+    buf.rung = buf.ladder.rung_at_least(float(np.median(now))) + 1  # learn()'s controller step takes one rung off
     seen = {}
     update = r.learner.update
 
