@@ -12,7 +12,8 @@ Four parts:
 - cost (the paper's Section IV.C): per training update, each strategy's replay side (everything
   run.py's Run.learn does besides the MASAC update, plus the step's add) as a fraction of that update,
   by buffer size and agent count; the drift refresh's cost and the staleness it leaves; and run.py's
-  training loop in steps per second per strategy;
+  training loop in steps per second per strategy; and the flat index's pcper iteration against
+  the ladder's, by buffer size (also alone: --only flat);
 - checkpoint: the size of run.py's checkpoint files and the time to write and read them, by rows
   stored in a buffer of the paper's capacity."""
 
@@ -58,9 +59,10 @@ def fill(buf, seed=0, chunk=100_000, rows=None):
     return buf
 
 
-def filled_buffer(strategy, rows, seed=0):
+def filled_buffer(strategy, rows, seed=0, index="ladder"):
     """A full Simple Spread-shaped buffer (3 agents)."""
-    return fill(ReplayBuffer([OBS] * AGENTS, [ACT] * AGENTS, STATE, rows, strategy=strategy, seed=seed), seed)
+    return fill(ReplayBuffer([OBS] * AGENTS, [ACT] * AGENTS, STATE, rows, strategy=strategy, index=index,
+                             seed=seed), seed)
 
 
 def time_loop(buf, iters, controller=True, update=True, drift=True):
@@ -120,6 +122,33 @@ def bench_replay(sizes, iters, rounds=5):
         print(f"{rows:>9} pcper: zeta={s['zeta']:.3g} window={s['window_frac']:.2f} "
               f"memory={memory:.3f}x the float32 payload ({buf_gb(rows):.2f} GB)")
         del bufs
+
+
+def bench_flat(sizes, iters, rounds=5):
+    """A pcper iteration with the flat index (Algorithm 1 as written) against the ladder index and
+    uniform sample(128), by buffer size; the cases take turns. Returns markdown lines."""
+    lines = ["## The flat index: Algorithm 1 as written", "",
+             "One `pcper` iteration (update_radius, sample(128), update with TD error and fresh snapshot) "
+             "per index, median µs, Simple Spread-shaped rows:", "",
+             "| rows | uniform sample(128) | ladder iteration | flat iteration | flat / ladder |",
+             "|---:|---:|---:|---:|---:|"]
+    for rows in sizes:
+        bufs = {"uniform": filled_buffer("uniform", rows), "ladder": filled_buffer("pcper", rows),
+                "flat": filled_buffer("pcper", rows, index="flat")}
+        flags = {"uniform": dict(controller=False, update=False), "ladder": {}, "flat": {}}
+        n = max(rounds, min(iters, 2 * 10 ** 7 // rows))  # fewer iterations where one takes milliseconds
+        for name, buf in bufs.items():  # warm caches and let zeta settle
+            time_loop(buf, max(1, n // 10), **flags[name])
+        times = {name: [] for name in bufs}
+        for _ in range(rounds):
+            for name, buf in bufs.items():
+                times[name].append(time_loop(buf, n // rounds, **flags[name])["total"])
+        us = {name: float(np.median(np.concatenate(t))) * 1e6 for name, t in times.items()}
+        lines.append(f"| {rows:.0e} | {us['uniform']:.0f} | {us['ladder']:.0f} ({us['ladder'] / us['uniform']:.1f}x) "
+                     f"| {us['flat']:.0f} ({us['flat'] / us['uniform']:.1f}x) | {us['flat'] / us['ladder']:.1f} |")
+        del bufs
+    print("\n" + "\n".join(lines), flush=True)
+    return lines
 
 
 # --- MASAC: the stacked learner against one module per network --------------------------------
@@ -395,8 +424,8 @@ def plot_overhead(curves, path):
             if points:
                 x, y = zip(*points)
                 ax.plot(x, 100 * np.array(y), marker="o", label=strategy)
-        ax.axhline(10, color="grey", linestyle="--", linewidth=1, label="10 % target")
         ax.set(xscale="log", xlabel="buffer rows", title=f"Simple Spread, {agents} agents")
+        ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("replay side / MASAC update (%)")
     axes[0][-1].legend(fontsize=8)
@@ -417,12 +446,13 @@ def bench_cost(quick, out):
     refresh = bench_refresh(10_000 if quick else 100_000, settings, 200 if quick else 4000,
                             32 if quick else 64, hidden, update_s[3])
     end_to_end = bench_end_to_end(10_000 if quick else 1_000_000, 20 if quick else 150, 2 if quick else 3, hidden)
+    flat = bench_flat([10_000] if quick else [10_000, 100_000, 1_000_000], 50 if quick else 2000)
     if out:
         os.makedirs(out, exist_ok=True)
         with open(os.path.join(out, "cost.md"), "w") as f:
             f.write("# What PC-PER costs (`python bench.py`)\n\nOne run on this project's 2-core machine; "
                     "compare figures only within it.\n\n")
-            f.write("\n".join(overhead + [""] + refresh + [""] + end_to_end) + "\n")
+            f.write("\n".join(overhead + [""] + refresh + [""] + end_to_end + [""] + flat) + "\n")
         plot_overhead(curves, os.path.join(out, "cost.png"))
         print(f"wrote {out}/cost.md and {out}/cost.png")
 
@@ -467,7 +497,7 @@ def main():
     parser.add_argument("--iters", type=int, default=3000, help="timed iterations per replay case")
     parser.add_argument("--out", default=None, help="where cost.md and cost.png go (default: results; "
                         "none with --quick)")
-    parser.add_argument("--only", choices=["replay", "masac", "cost", "checkpoint"], default=None,
+    parser.add_argument("--only", choices=["replay", "masac", "cost", "flat", "checkpoint"], default=None,
                         help="run one section")
     args = parser.parse_args()
     out = args.out or (None if args.quick else "results")
@@ -477,6 +507,8 @@ def main():
         bench_masac(*((5, 64) if args.quick else (100, 256)))
     if args.only in (None, "cost"):
         bench_cost(args.quick, out)
+    if args.only == "flat":  # also part of cost
+        bench_flat([10_000] if args.quick else [10_000, 100_000, 1_000_000], 50 if args.quick else 2000)
     if args.only in (None, "checkpoint"):
         bench_checkpoint(*(([100, 10_000], 100_000, 1) if args.quick else ([100, 100_000, 1_000_000], 5_000_000, 3)))
 

@@ -6,6 +6,7 @@ Algorithm 1 of the paper, line by line:
 
     d_i(tau)                               gaussian_kl (stochastic) or l2_drift (deterministic)
     C(tau) = 1/N sum_i d_i(tau)            policy_drift
+    C-bar_t = median C(tau) over B         median_drift
     zeta_{t+1} = kappa zeta_t, zeta_t / kappa or zeta_t       adapt_radius
     W_t = {tau in B : C(tau) <= zeta_t}    consistency_window
     p(tau) = (delta(tau) + eps)^alpha      td_priority
@@ -131,6 +132,22 @@ def adapt_radius(zeta, median_drift, zeta_target, kappa):
     if median_drift < 0.5 * zeta_target:
         return zeta / kappa
     return zeta
+
+
+def median_drift(drift, median_rows, rng):
+    """C-bar_t, the median of the cached drift (n,): over every row while n <= median_rows, else over
+    a systematic random subset, every stride-th row from a random offset, an odd number close to
+    median_rows. Each row is equally likely to be in it, it spans all ages evenly, and it costs a
+    strided read instead of median_rows random gathers."""
+    if len(drift) <= median_rows:
+        return float(np.median(drift))
+    stride = len(drift) // median_rows
+    sub = drift[int(rng.integers(stride))::stride]
+    # an odd count, so the median is one row's drift; copied, so the strided read is made once and
+    # the partition runs on contiguous memory
+    sub = np.array(sub[:len(sub) - 1 + len(sub) % 2])
+    sub.partition(len(sub) // 2)
+    return float(sub[len(sub) // 2])
 
 
 def consistency_window(drift, zeta):
@@ -298,7 +315,7 @@ class LadderIndex:
         # PER weights' normaliser needs the window's minimum priority: per bucket and block, exact
         self._block_min = np.full((self._n_buckets + 1, n_blocks), np.inf) if per_weights else None
         self._bucket_min = np.full(self._n_buckets + 1, np.inf) if per_weights else None
-        self._used = 0  # blocks that have held rows: past them every sum is zero
+        self._used = 0  # with PER weights: blocks that have held rows (past them every minimum is inf)
 
     def _level(self, rung):
         return rung + self.ladder.R if self.ladder is not None else 0
@@ -323,8 +340,8 @@ class LadderIndex:
         level = self._window_level
         self._add_mass(blocks, new_p * (bucket <= level) - old_p * (old_bucket <= level))
         self.bucket[rows], self.priority[rows] = bucket, priority
-        self._used = max(self._used, int(blocks.max()) + 1)
         if self._block_min is not None:
+            self._used = max(self._used, int(blocks.max()) + 1)
             self._refresh_min(np.concatenate([old_bucket, bucket]), np.concatenate([blocks, blocks]))
 
     def _add_mass(self, blocks, delta):
@@ -594,6 +611,40 @@ def _snapshot(name, psi, act_dims, n, keys, kind, check=True, dtype=np.float32):
     return {k: _side_by_side(f"{name}[.][{k!r}]", [p[k] for p in psi], act_dims, n, check, dtype) for k in keys}
 
 
+def _drift_side_by_side(old, columns, new, kind, act_starts):
+    """policy_drift with every agent's snapshot side by side: old (n, width) float64 holds the
+    snapshot fields at `columns`; new {key: (n, sum A_i)} float64. Returns C(tau) (n,)."""
+    n_agents = len(act_starts)
+    if kind == "gaussian":
+        # every term is one action dimension's KL (times 2), >= 0 but for rounding: clipped there, a
+        # row's sum over all agents' dimensions is 2N C(tau), with no per-agent pass
+        terms = _twice_kl_terms(old[:, columns["mean"]], old[:, columns["log_std"]], new["mean"], new["log_std"])
+        return np.maximum(terms, 0.0, out=terms).sum(axis=1) * (0.5 / n_agents)
+    diff = old[:, columns["mu"]] - new["mu"]
+    per_agent = np.sqrt(np.add.reduceat(diff * diff, act_starts, axis=1))
+    return per_agent.sum(axis=1) * (1.0 / n_agents)
+
+
+def _pack(field, width, obs_dims, act_dims, state_dim, kind, t):
+    """Transitions t (add's arguments, by name) checked and packed into float32 records (n, width)."""
+    state = np.asarray(t["state"])
+    n = {1: 1, 2: state.shape[0] if state.ndim == 2 else 0}.get(state.ndim, 0)
+    if n < 1:
+        raise ValueError(f"state must have shape (state_dim,) or (n, state_dim); got {state.shape}")
+    term = np.asarray(t["terminated"])
+    if term.size != n or term.ndim > 1 or not ((term == 0) | (term == 1)).all():
+        raise ValueError(f"terminated must be {n} booleans (0/1); got {term!r:.80}")
+    row = np.empty((n, width), np.float32)
+    for name, size in (("state", state_dim), ("next_state", state_dim), ("rew", len(obs_dims))):
+        row[:, field[name]] = _rows(name, t[name], size, n)
+    row[:, field["terminated"]] = term.reshape(n, 1)
+    for name, dims in (("obs", obs_dims), ("next_obs", obs_dims), ("act", act_dims)):
+        row[:, field[name]] = _side_by_side(name, t[name], dims, n)
+    for key, x in _snapshot("psi", t["psi"], act_dims, n, POLICY_KINDS[kind][0], kind).items():
+        row[:, field[key]] = x
+    return row
+
+
 def _check_idx(idx, size):
     idx = np.asarray(idx)
     if idx.ndim != 1 or not (idx.dtype.kind in "iu" or idx.size == 0):
@@ -711,27 +762,12 @@ class ReplayBuffer:
         Everything is checked before anything is written. New rows get drift 0 and the running
         maximum priority. Returns the (n,) row indices written.
         """
-        state_arr = np.asarray(state)
-        n = {1: 1, 2: state_arr.shape[0] if state_arr.ndim == 2 else 0}.get(state_arr.ndim, 0)
-        if n < 1:
-            raise ValueError(f"state must have shape (state_dim,) or (n, state_dim); got {state_arr.shape}")
+        row = _pack(self._field, self.record.shape[1], self.obs_dims, self.act_dims, self.state_dim, self.kind,
+                    dict(obs=obs, act=act, rew=rew, next_obs=next_obs, state=state, next_state=next_state,
+                         terminated=terminated, psi=psi))
+        n = len(row)
         if n > self.capacity:
             raise ValueError(f"cannot add {n} rows to a buffer of capacity {self.capacity}")
-        term = np.asarray(terminated)
-        if term.size != n or term.ndim > 1 or not ((term == 0) | (term == 1)).all():
-            raise ValueError(f"terminated must be {n} booleans (0/1); got {term!r:.80}")
-        row = np.empty((n, self.record.shape[1]), np.float32)
-        f = self._field
-        row[:, f["state"]] = _rows("state", state, self.state_dim, n)
-        row[:, f["next_state"]] = _rows("next_state", next_state, self.state_dim, n)
-        row[:, f["rew"]] = _rows("rew", rew, self.n_agents, n)
-        row[:, f["terminated"]] = term.reshape(n, 1)
-        for name, xs, dims in (("obs", obs, self.obs_dims), ("next_obs", next_obs, self.obs_dims),
-                               ("act", act, self.act_dims)):
-            row[:, f[name]] = _side_by_side(name, xs, dims, n)
-        for key, x in _snapshot("psi", psi, self.act_dims, n, POLICY_KINDS[self.kind][0], self.kind).items():
-            row[:, f[key]] = x
-
         rows = (self.ptr + np.arange(n)) % self.capacity
         self.record[rows] = row
         if self.far is not None:
@@ -813,15 +849,7 @@ class ReplayBuffer:
             return policy_drift(old, new, self.kind)
         # all agents in one pass: only the snapshot columns, float64 once, so no ufunc below casts
         old = self.record[idx, self._psi_columns].astype(np.float64)
-        f = self._psi_in_columns
-        if self.kind == "gaussian":
-            # every term is one action dimension's KL (times 2), >= 0 but for rounding: clipped
-            # there, a row's sum over all agents' dimensions is 2N C(tau), with no per-agent pass
-            terms = _twice_kl_terms(old[:, f["mean"]], old[:, f["log_std"]], new["mean"], new["log_std"])
-            return np.maximum(terms, 0.0, out=terms).sum(axis=1) * (0.5 / self.n_agents)
-        diff = old[:, f["mu"]] - new["mu"]
-        per_agent = np.sqrt(np.add.reduceat(diff * diff, self._act_starts, axis=1))
-        return per_agent.sum(axis=1) * (1.0 / self.n_agents)
+        return _drift_side_by_side(old, self._psi_in_columns, new, self.kind, self._act_starts)
 
     def set_far(self, idx, far):
         """ReF-ER: store rows' far-policy flags far (B, N) bool, as classified when sampled."""
@@ -873,26 +901,11 @@ class ReplayBuffer:
     # --- the controller -------------------------------------------------------------------------
 
     def update_radius(self):
-        """One controller step: the median cached drift, adapt_radius on the ladder, then the
-        clamp safeguard. Returns zeta_t.
-
-        The median is over the whole buffer while it holds at most median_rows rows. Beyond that it
-        is over a systematic random subset: every stride-th row from a random offset, an odd number
-        close to median_rows. Each row is equally likely to be in it, it spans all ages evenly, and
-        it costs a strided read instead of median_rows random gathers.
-        """
+        """One controller step: median_drift of the cached drift, adapt_radius on the ladder, then
+        the clamp safeguard. Returns zeta_t."""
         if not self.size:
             return self.zeta
-        if self.size <= self.median_rows:
-            median = float(np.median(self.drift[:self.size]))
-        else:
-            stride = self.size // self.median_rows
-            sub = self.drift[int(self.rng.integers(stride)):self.size:stride]
-            # an odd count, so the median is one row's drift; copied, so the strided read is made
-            # once and the partition runs on contiguous memory
-            sub = np.array(sub[:len(sub) - 1 + len(sub) % 2])
-            sub.partition(len(sub) // 2)
-            median = float(sub[len(sub) // 2])
+        median = median_drift(self.drift[:self.size], self.median_rows, self.rng)
         self._last["median_drift"] = median
         if not self.windowed:
             return self.zeta

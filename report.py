@@ -1,10 +1,13 @@
-"""Table I, Fig. 2, Fig. 3 and PC-PER's diagnostics from measured runs.
+"""Table I, Fig. 2, Fig. 3 and PC-PER's diagnostics from measured runs, with statistics that suit a
+handful of seeds.
 
     python report.py RUNS_DIR --out DIR        # or: python run.py report RUNS_DIR --out DIR
 
-Reads every run folder (config.json and progress.csv) under RUNS_DIR, at any depth, and writes
-table.md, curves.png, ablation.png and diagnostics.png (one of each per task, with the task's name
-as a suffix, when RUNS_DIR holds several).
+Reads every run folder (config.json and progress.csv) under RUNS_DIR, at any depth. The unit is the
+seed: a cell of the table is one task, one budget (the steps its runs reached) and one strategy,
+with each seed once; runs that did not reach their budget are set aside and listed. Writes
+table.md and, per task and budget, curves.png, ablation.png (when there is an ablation to show) and
+diagnostics.png; the file names get the task (and the budget) as a suffix when RUNS_DIR holds several.
 """
 
 import argparse
@@ -14,10 +17,11 @@ import os
 import sys
 
 import numpy as np
+from scipy import stats
 
 from pcper import STRATEGIES
 
-# Table I of the paper (MASAC base; mean ± std over seeds)
+# Table I of the paper (MASAC base; mean ± std over seeds), at the paper's budgets
 PAPER = {
     "pusher": {"pcper": "-30.4 ± 5.5", "refer": "-34.9 ± 6.1", "is": "-35.6 ± 6", "uniform": "43 ± 9.1 (sign missing)"},
     "halfcheetah": {"pcper": "4900 ± 711", "refer": "4200 ± 809", "is": "3600 ± 721", "uniform": "2750 ± 783"},
@@ -25,12 +29,20 @@ PAPER = {
     "spread": {"pcper": "-8.4 ± 2.1", "refer": "-10.1 ± 2.4", "is": "-12.3 ± 2.3", "uniform": "-14.4 ± 4"},
     "multiwalker": {"pcper": "221 ± 16", "refer": "205 ± 40", "is": "201 ± 43", "uniform": "168 ± 51"},
 }
+PAPER_BUDGET = {"spread": 400_000, "multiwalker": 300_000, "halfcheetah": 400_000, "hopper": 400_000, "pusher": 300_000}
+PAPER_GAIN = 14.6  # the paper's average improvement over the strongest baseline, in %
 # the paper does not say how it aggregates returns over agents; these are the ones its figures fit
 # (the README's "Departures")
 AGGREGATION = {"spread": "mean", "multiwalker": "sum", "halfcheetah": "mean", "hopper": "mean", "pusher": "mean"}
 BASELINES = ("uniform", "is", "refer")  # what PC-PER is compared with in Table I
-LAST_EVALS = 5  # "final" return: the mean of each run's last 5 evaluations after learning starts
+ABLATIONS = ("pc", "per", "uniform")  # Fig. 3: PC-PER against its parts
+FINAL_FRACTION = 0.1  # the final return: the evaluations in the last 10 % of a run's steps
+LEVEL = 0.95
+RESAMPLES = 4000
+RANDOM_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "random")
 
+
+# --- runs --------------------------------------------------------------------------------------
 
 def load_runs(runs_dir):
     """Every run folder under runs_dir (any depth) with config.json and progress.csv."""
@@ -43,7 +55,8 @@ def load_runs(runs_dir):
         with open(os.path.join(root, "progress.csv"), newline="") as f:
             rows = list(csv.DictReader(f))
         runs.append(dict(dir=root, env=config["env"], replay=config["replay"], seed=config["seed"],
-                         steps=config["steps"], learning_starts=config.get("learning_starts", 0), rows=rows))
+                         steps=config["steps"], reached=int(rows[-1]["step"]) if rows else 0,
+                         zeta_target=config.get("zeta_target"), rows=rows))
     return runs
 
 
@@ -57,11 +70,137 @@ def evaluations(run, aggregation):
     return np.array(steps), np.array([seen[s] for s in steps])
 
 
-def final_return(run, aggregation, last=LAST_EVALS):
-    """The mean of the run's last `last` evaluations among those after learning started."""
+def final_return(run, aggregation, fraction=FINAL_FRACTION):
+    """The mean of the run's evaluations in the last `fraction` of its steps (at least the last one)."""
     steps, returns = evaluations(run, aggregation)
-    returns = returns[steps > run["learning_starts"]][-last:]
+    if not len(steps):
+        return float("nan")
+    late = steps >= (1 - fraction) * run["reached"]
+    late[-1] = True
+    return float(returns[late].mean())
+
+
+def curve_mean(run, aggregation):
+    """The mean of all the run's evaluations: the area under its curve over the steps."""
+    returns = evaluations(run, aggregation)[1]
     return float(returns.mean()) if len(returns) else float("nan")
+
+
+def cells(runs, fraction=FINAL_FRACTION):
+    """{(env, budget): {replay: {seed: dict(final, curve, dir)}}} of the finished runs, each seed
+    once; also the unfinished runs and the duplicated seeds ((kept, also) folder pairs)."""
+    table, unfinished, duplicates = {}, [], []
+    for run in sorted(runs, key=lambda r: r["dir"]):
+        if run["reached"] < run["steps"]:
+            unfinished.append(run)
+            continue
+        cell = table.setdefault((run["env"], run["reached"]), {}).setdefault(run["replay"], {})
+        if run["seed"] in cell:
+            duplicates.append((cell[run["seed"]]["dir"], run["dir"]))
+            continue
+        aggregation = AGGREGATION[run["env"]]
+        cell[run["seed"]] = dict(final=final_return(run, aggregation, fraction),
+                                 curve=curve_mean(run, aggregation), dir=run["dir"])
+    return dict(sorted(table.items())), unfinished, duplicates
+
+
+def finals(cell):
+    return np.array([s["final"] for _, s in sorted(cell.items())])
+
+
+# --- statistics --------------------------------------------------------------------------------
+
+def iqm(x, axis=-1):
+    """The interquartile mean: the mean of the middle half (Agarwal et al. 2021)."""
+    return stats.trim_mean(x, 0.25, axis=axis)
+
+
+def iqm_interval(x, rng, level=LEVEL):
+    """A percentile bootstrap interval of the IQM, resampling seeds (one stratum: one task)."""
+    x = np.asarray(x, float)
+    if len(x) < 2:
+        return float("nan"), float("nan")
+    resampled = iqm(x[rng.integers(0, len(x), (RESAMPLES, len(x)))])
+    return tuple(np.quantile(resampled, [(1 - level) / 2, (1 + level) / 2]))
+
+
+def mean_difference_interval(a, b, level, rng):
+    """A BCa bootstrap interval of mean(a) - mean(b), each group resampled apart."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if np.ptp(a) == 0 and np.ptp(b) == 0:  # no spread: the bootstrap has nothing to resample
+        return a.mean() - b.mean(), a.mean() - b.mean()
+    res = stats.bootstrap((a, b), lambda x, y, axis: x.mean(axis) - y.mean(axis), vectorized=True,
+                          paired=False, confidence_level=level, n_resamples=RESAMPLES, method="BCa",
+                          random_state=rng)
+    return float(res.confidence_interval.low), float(res.confidence_interval.high)
+
+
+def welch(a, b, level):
+    """Welch's t-test of mean(a) = mean(b): the two-sided p-value and the confidence interval of
+    mean(a) - mean(b) at `level`. With no spread in either group: p 0 or 1, the interval a point."""
+    if np.ptp(a) == 0 and np.ptp(b) == 0:
+        d = float(np.mean(a) - np.mean(b))
+        return (0.0 if d else 1.0), (d, d)
+    test = stats.ttest_ind(a, b, equal_var=False)
+    ci = test.confidence_interval(confidence_level=level)
+    return float(test.pvalue), (float(ci.low), float(ci.high))
+
+
+def probability_of_improvement(a, b):
+    """P(A > B) + P(A = B) / 2 for a random seed of each (the Mann-Whitney U over n_a n_b)."""
+    a, b = np.asarray(a, float)[:, None], np.asarray(b, float)[None, :]
+    return float(((a > b) + 0.5 * (a == b)).mean())
+
+
+def improvement_interval(a, b, level, rng):
+    """A percentile bootstrap interval of P(A > B), each group resampled apart."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    ra, rb = a[rng.integers(0, len(a), (RESAMPLES, len(a)))], b[rng.integers(0, len(b), (RESAMPLES, len(b)))]
+    p = ((ra[:, :, None] > rb[:, None, :]) + 0.5 * (ra[:, :, None] == rb[:, None, :])).mean(axis=(1, 2))
+    return tuple(np.quantile(p, [(1 - level) / 2, (1 + level) / 2]))
+
+
+def holm_levels(pvalues, level=LEVEL):
+    """Holm's step-down correction for m comparisons: each one's adjusted p-value and the confidence
+    level of its corrected interval (1 - alpha / (m - rank), rank 0 for the smallest p)."""
+    m, alpha = len(pvalues), 1 - level
+    order = np.argsort(pvalues, kind="stable")
+    adjusted, levels, running = np.empty(m), np.empty(m), 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (m - rank) * pvalues[i]))
+        adjusted[i], levels[i] = running, 1 - alpha / (m - rank)
+    return adjusted, levels
+
+
+def verdict(low, high, n_a, n_b):
+    """The only words the report uses for a difference: better or worse when the corrected
+    interval excludes 0 and both sides have at least 5 seeds."""
+    if min(n_a, n_b) >= 5 and (low > 0 or high < 0):
+        return "better" if low > 0 else "worse"
+    return f"no detectable difference (n = {n_a} vs {n_b})"
+
+
+def compare(ours, baselines, rng, level=LEVEL):
+    """pcper's final returns against each baseline's: {name: dict(diff, words, and with two seeds or
+    more a side: low, high (Welch), bca_low, bca_high, level, p, p_holm, poi, poi_low, poi_high)},
+    Holm-corrected across the baselines that have an interval. Welch's interval decides the words:
+    at 5 seeds a bootstrap interval covers the true difference less often than its level says."""
+    out = {b: dict(diff=float(np.mean(ours) - np.mean(theirs)), words="one seed on a side: no interval, "
+                   "no detectable difference") for b, theirs in baselines.items()}
+    tested = [b for b, theirs in baselines.items() if min(len(ours), len(theirs)) >= 2]
+    if not tested:
+        return out
+    pvalues = np.array([welch(ours, baselines[b], level)[0] for b in tested])
+    adjusted, levels = holm_levels(pvalues, level)
+    for b, p, p_holm, lvl in zip(tested, pvalues, adjusted, levels):
+        theirs = baselines[b]
+        low, high = welch(ours, theirs, lvl)[1]
+        bca_low, bca_high = mean_difference_interval(ours, theirs, lvl, rng)
+        poi_low, poi_high = improvement_interval(ours, theirs, level, rng)
+        out[b].update(low=low, high=high, bca_low=bca_low, bca_high=bca_high, level=lvl, p=p, p_holm=p_holm,
+                      poi=probability_of_improvement(ours, theirs), poi_low=poi_low, poi_high=poi_high,
+                      words=verdict(low, high, len(ours), len(theirs)))
+    return out
 
 
 def improvement(ours, best):
@@ -69,96 +208,145 @@ def improvement(ours, best):
     return (ours - best) / abs(best)
 
 
-def bootstrap_interval(a, b, resamples=10_000, level=0.95, seed=0):
-    """Percentile bootstrap interval of mean(a) - mean(b), resampling each group with replacement."""
-    rng = np.random.default_rng(seed)
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    diffs = (rng.choice(a, (resamples, len(a))).mean(1) - rng.choice(b, (resamples, len(b))).mean(1))
-    return tuple(np.quantile(diffs, [(1 - level) / 2, (1 + level) / 2]))
+def headline(groups, rng, level=LEVEL):
+    """The paper's average: the mean over tasks of pcper's % improvement over each task's strongest
+    baseline, with a percentile bootstrap interval resampling the seeds of every group.
+    groups: [(pcper finals, strongest baseline's finals)]. Returns (gain, low, high) in %."""
+    gain = 100 * np.mean([improvement(np.mean(a), np.mean(b)) for a, b in groups])
+    if min(min(len(a), len(b)) for a, b in groups) < 2:
+        return gain, float("nan"), float("nan")
+    draws = []
+    for a, b in groups:
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        ma = a[rng.integers(0, len(a), (RESAMPLES, len(a)))].mean(1)
+        mb = b[rng.integers(0, len(b), (RESAMPLES, len(b)))].mean(1)
+        draws.append((ma - mb) / np.abs(mb))
+    low, high = np.quantile(100 * np.mean(draws, axis=0), [(1 - level) / 2, (1 + level) / 2])
+    return gain, float(low), float(high)
 
 
-def summarize(runs):
-    """{env: {replay: final returns of its seeds}}, with the env's aggregation over agents."""
-    table = {}
-    for run in runs:
-        table.setdefault(run["env"], {}).setdefault(run["replay"], []).append(
-            final_return(run, AGGREGATION[run["env"]]))
-    return table
+# --- the table ---------------------------------------------------------------------------------
+
+def random_reference(env, random_dir=RANDOM_DIR):
+    """The measured return of uniform-random play on env (results/random/<env>.json), or None."""
+    path = os.path.join(random_dir, f"{env}.json")
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
 
 
-def table_markdown(runs):
-    """Table I's layout from measured runs, with the paper's figures and PC-PER's improvement."""
-    table = summarize(runs)
+def cell_text(cell, env, s):
+    v = finals(cell)
+    text = f"{v.mean():.2f} ± {v.std(ddof=1):.2f} (n={len(v)})" if len(v) > 1 else f"{v[0]:.2f} (n=1)"
+    if len(v) > 1:
+        low, high = iqm_interval(v, np.random.default_rng(0))
+        text += f"<br>IQM {iqm(v):.2f} [{low:.2f}, {high:.2f}]"
+    curve = np.array([x["curve"] for x in cell.values()])
+    text += f"<br>curve {curve.mean():.2f}" + (f" ± {curve.std(ddof=1):.2f}" if len(curve) > 1 else "")
+    if s in PAPER.get(env, {}):
+        text += f"<br>paper: {PAPER[env][s]}"
+    return text
+
+
+def table_markdown(runs, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
+    """Table I's layout from measured runs, then pcper against each baseline, the paper's headline
+    figure, and what was set aside."""
+    table, unfinished, duplicates = cells(runs, fraction)
     strategies = [s for s in STRATEGIES if any(s in t for t in table.values())]
-    budgets = {env: sorted({r["steps"] for r in runs if r["env"] == env}) for env in table}
-    averaged = sorted({min(LAST_EVALS, int((evaluations(r, "mean")[0] > r["learning_starts"]).sum())) for r in runs})
-    lines = [f"Final evaluation return: per run, the mean of its last {LAST_EVALS} evaluations of the "
-             f"deterministic policy after learning starts (fewer where a run has fewer; here "
-             f"{'/'.join(map(str, averaged))}); then "
-             "mean ± std over seeds (n seeds; no std for n = 1). Aggregation over agents: the mean "
-             "for spread and the MaMuJoCo tasks, the sum for multiwalker (see the README's Departures).", "",
-             "| task | budget | agents | " + " | ".join(strategies) + " |",
-             "|---|---|---|" + "---|" * len(strategies)]
-    gains = []
-    for env, by_replay in table.items():
-        cells = []
-        for s in strategies:
-            v = np.array(by_replay.get(s, []))
-            if len(v) > 1:
-                cell = f"{v.mean():.2f} ± {v.std(ddof=1):.2f} (n={len(v)})"
-            else:
-                cell = f"{v[0]:.2f} (n=1)" if len(v) else "–"
-            if s in PAPER.get(env, {}):
-                cell += f"<br>paper: {PAPER[env][s]}"
-            cells.append(cell)
-        lines.append(f"| {env} | {'/'.join(str(b) for b in budgets[env])} | {AGGREGATION[env]} | " + " | ".join(cells) + " |")
-    lines += ["", "PC-PER against the strongest baseline (uniform, IS, ReF-ER) per task; the interval is a 95% "
-              "percentile bootstrap of the difference of means over seeds:", ""]
-    for env, by_replay in table.items():
-        present = [b for b in BASELINES if by_replay.get(b)]
+    lines = [f"Final return: per run, the mean of its evaluations (deterministic policy) in the last "
+             f"{100 * fraction:g} % of its steps, at least one; per cell, mean ± std over seeds (n seeds), "
+             f"then the interquartile mean (IQM) with a 95 % bootstrap interval over seeds. 'curve' is "
+             "the mean of every evaluation of a run (the area under its curve), mean ± std over seeds. "
+             "Aggregation over agents: the mean for spread and the MaMuJoCo tasks, the sum for multiwalker "
+             "(see the README's Departures). 'paper' is Table I at the paper's budget (300k or 400k steps).", "",
+             "| task | steps | agents | " + " | ".join(strategies) + " | random play |",
+             "|---|---|---|" + "---|" * (len(strategies) + 1)]
+    for (env, budget), by_replay in table.items():
+        random = random_reference(env, random_dir)
+        cells_ = [cell_text(by_replay[s], env, s) if s in by_replay else "–" for s in strategies]
+        ref = (f"{random['return'][AGGREGATION[env]]['mean']:.2f} ± {random['return'][AGGREGATION[env]]['std']:.2f}"
+               f" ({random['episodes']} episodes)") if random else "not measured"
+        lines.append(f"| {env} | {budget} | {AGGREGATION[env]} | " + " | ".join(cells_) + f" | {ref} |")
+    lines += ["", "PC-PER against each baseline (uniform, IS, ReF-ER), per task and budget: the difference "
+              "of mean final returns with two intervals at the Holm-corrected level (Holm across the "
+              "baselines): Welch's t interval, and a BCa bootstrap interval (at 5 seeds the BCa interval "
+              "covers the true difference less often than its level says, so Welch's decides the words); "
+              "Welch's p-value, also Holm-adjusted; and the probability that a pcper seed beats a baseline "
+              "seed, with a 95 % bootstrap interval. 'better' or 'worse' only when the corrected Welch "
+              "interval excludes 0 and both sides have 5 seeds or more.", ""]
+    groups, rng = [], np.random.default_rng(0)
+    for (env, budget), by_replay in table.items():
+        present = {b: finals(by_replay[b]) for b in BASELINES if b in by_replay}
         if "pcper" not in by_replay or not present:
-            lines.append(f"- {env}: no comparison (it needs pcper and at least one of {', '.join(BASELINES)})")
+            lines.append(f"- {env}, {budget} steps: no comparison (it needs pcper and at least one of "
+                         f"{', '.join(BASELINES)})")
             continue
-        best = max(present, key=lambda b: np.mean(by_replay[b]))
-        ours, theirs = np.mean(by_replay["pcper"]), np.mean(by_replay[best])
-        gain = improvement(ours, theirs)
-        gains.append(gain)
-        if min(len(by_replay["pcper"]), len(by_replay[best])) < 2:
-            note = "one seed on a side: no interval, so no evidence either way"
-        else:
-            low, high = bootstrap_interval(by_replay["pcper"], by_replay[best])
-            verdict = "a clear difference" if low > 0 or high < 0 else "within noise"
-            note = f"95% interval [{low:+.2f}, {high:+.2f}]: {verdict}"
-        lines.append(f"- {env}: PC-PER {ours:.2f} vs {best} {theirs:.2f}: {100 * gain:+.1f}% "
-                     f"(difference {ours - theirs:+.2f}, {note})")
-    if gains:
-        lines.append(f"- average improvement over the strongest baseline: {100 * np.mean(gains):+.1f}% "
-                     "(the paper reports +14.6%)")
+        ours = finals(by_replay["pcper"])
+        best = max(present, key=lambda b: present[b].mean())
+        groups.append((ours, present[best]))
+        lines.append(f"- {env}, {budget} steps: pcper {ours.mean():.2f}; strongest baseline by mean final "
+                     f"return: {best} ({present[best].mean():.2f})")
+        for b, c in compare(ours, present, rng).items():
+            if "low" not in c:
+                lines.append(f"  - vs {b}: {c['diff']:+.2f}, {c['words']}")
+                continue
+            lines.append(f"  - vs {b}: {c['diff']:+.2f}, {100 * c['level']:.1f} % intervals Welch "
+                         f"[{c['low']:+.2f}, {c['high']:+.2f}], BCa [{c['bca_low']:+.2f}, {c['bca_high']:+.2f}]; "
+                         f"Welch p = {c['p']:.3f} (Holm {c['p_holm']:.3f}), "
+                         f"P(pcper > {b}) = {c['poi']:.2f} [{c['poi_low']:.2f}, {c['poi_high']:.2f}]: {c['words']}")
+    if groups:
+        gain, low, high = headline(groups, rng)
+        interval = f" [{low:+.1f}, {high:+.1f}] (95 % bootstrap over seeds)" if low == low else " (no interval: one seed)"
+        lines += ["", f"Average improvement over the strongest baseline, over {len(groups)} task(s): "
+                  f"{gain:+.1f} %{interval}; the paper reports +{PAPER_GAIN} % at its budgets."]
+    if unfinished:
+        lines += ["", "Set aside: unfinished runs (steps reached of the budget): " + ", ".join(
+            f"{os.path.basename(r['dir'])} ({r['reached']} of {r['steps']})" for r in unfinished)]
+    if duplicates:
+        lines += ["", "Duplicated seeds, reported once: " + ", ".join(
+            f"{os.path.basename(also)} (the same seed as {os.path.basename(kept)})" for kept, also in duplicates)]
     return "\n".join(lines) + "\n"
 
 
-def plot_curves(runs, env, strategies, path, title):
-    """Evaluation return against steps: the mean over seeds and a ±std band, one colour per strategy."""
+# --- figures -----------------------------------------------------------------------------------
+
+def paper_value(env, strategy):
+    text = PAPER.get(env, {}).get(strategy, "")
+    return None if not text or "sign missing" in text else float(text.split(" ±")[0])
+
+
+def plot_curves(runs, env, strategies, path, title, random=None):
+    """Evaluation return against steps: the mean over seeds with markers at the evaluations and a
+    ±1 std band, one colour per strategy; random play dashed, the paper's Table I as stars at the right."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    aggregation = AGGREGATION[env]
+    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    aggregation, right = AGGREGATION[env], max([r["reached"] for r in runs if r["env"] == env] or [1])
     for s in strategies:
-        curves = [evaluations(r, aggregation) for r in runs if r["env"] == env and r["replay"] == s]
-        curves = [c for c in curves if len(c[0])]
+        curves = {r["seed"]: evaluations(r, aggregation) for r in runs if r["env"] == env and r["replay"] == s}
+        curves = [c for c in curves.values() if len(c[0])]
         if not curves:
             continue
-        k = min(len(c[0]) for c in curves)  # the steps every seed reached
+        k = min(len(c[0]) for c in curves)  # the evaluations every seed reached
         steps, returns = curves[0][0][:k], np.array([c[1][:k] for c in curves])
         mean, std = returns.mean(0), returns.std(0)
         color = f"C{list(STRATEGIES).index(s)}"  # a strategy keeps its colour in Fig. 2 and Fig. 3
-        ax.plot(steps, mean, label=f"{s} (n={len(curves)})", color=color)
+        ax.plot(steps, mean, marker="o", markersize=3, label=f"{s} (n={len(curves)})", color=color)
         ax.fill_between(steps, mean - std, mean + std, alpha=0.2, color=color)
+        if paper_value(env, s) is not None:
+            ax.scatter([right], [paper_value(env, s)], marker="*", s=110, color=color, clip_on=False, zorder=3)
+    if random is not None:
+        ax.axhline(random["return"][aggregation]["mean"], color="grey", linestyle="--", linewidth=1,
+                   label="random play")
+    if any(paper_value(env, s) is not None for s in strategies):
+        ax.scatter([], [], marker="*", s=110, color="black",
+                   label=f"paper, {PAPER_BUDGET[env] // 1000}k steps (drawn at {right // 1000}k)")
     ax.set_xlabel("environment steps")
     ax.set_ylabel(f"evaluation return ({aggregation} over agents)")
     ax.set_title(title)
-    ax.legend()
+    ax.legend(fontsize=8, title="band: ±1 std over the n seeds", title_fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -166,20 +354,28 @@ def plot_curves(runs, env, strategies, path, title):
 
 
 def plot_diagnostics(runs, env, path):
-    """PC-PER's controller over training: zeta and zeta_eff, window fraction, median drift, replay age."""
+    """The controller over training for pcper and pc: zeta and zeta_eff, window fraction, median
+    drift against the controller's thresholds (0.5, 1 and 1.5 zeta_target), replay age; one line per seed."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    panels = [("zeta", "ζ and ζ_eff", True), ("window_frac", "window fraction", False),
+    panels = [("zeta", "ζ (solid) and ζ_eff (dashed)", True), ("window_frac", "window fraction", False),
               ("median_drift", "median cached drift", True), ("replay_age", "replay age (steps)", False)]
     fig, axes = plt.subplots(2, 2, figsize=(10, 6.5), sharex=True)
+    windowed = [r for r in runs if r["env"] == env and r["replay"] in ("pcper", "pc")]
     for ax, (column, label, log) in zip(axes.flat, panels):
-        for run in (r for r in runs if r["env"] == env and r["replay"] == "pcper"):
-            rows = [r for r in run["rows"] if r[column]]
+        for run in windowed:
+            rows = [r for r in run["rows"] if r.get(column)]
             steps = [int(r["step"]) for r in rows]
-            line, = ax.plot(steps, [float(r[column]) for r in rows], label=f"seed {run['seed']}")
+            color = f"C{list(STRATEGIES).index(run['replay'])}"
+            ax.plot(steps, [float(r[column]) for r in rows], color=color, alpha=0.7, linewidth=1)
             if column == "zeta":
-                ax.plot(steps, [float(r["zeta_eff"]) for r in rows], ls="--", color=line.get_color())
+                ax.plot(steps, [float(r["zeta_eff"]) for r in rows], ls="--", color=color, alpha=0.7, linewidth=1)
+        if column == "median_drift":
+            for target in sorted({r["zeta_target"] for r in windowed if r["zeta_target"]}):
+                for factor, style in ((0.5, ":"), (1.0, "-"), (1.5, ":")):
+                    ax.axhline(factor * target, color="black", linestyle=style, linewidth=0.8)
+            ax.text(0.01, 0.02, "lines: 0.5, 1 and 1.5 ζ_target", transform=ax.transAxes, fontsize=7)
         ax.set_ylabel(label + (" (log)" if log else ""))
         if log:
             ax.set_yscale("log")
@@ -188,30 +384,40 @@ def plot_diagnostics(runs, env, path):
         ax.grid(alpha=0.3)
     for ax in axes[1]:
         ax.set_xlabel("environment steps")
-    axes[0, 0].legend(fontsize=8, title="solid ζ, dashed ζ_eff", title_fontsize=8)
-    fig.suptitle(f"PC-PER's controller on {env}")
+    for s in ("pcper", "pc"):
+        seeds = len({r["seed"] for r in windowed if r["replay"] == s})
+        if seeds:
+            axes[0, 0].plot([], [], color=f"C{list(STRATEGIES).index(s)}", label=f"{s} ({seeds} seed{'s' * (seeds != 1)})")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(f"The consistency window's controller on {env}, one line per seed")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
 
-def write_report(runs_dir, out):
-    """Write table.md and, per task, curves, ablation and diagnostics PNGs from the runs in runs_dir."""
+def write_report(runs_dir, out, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
+    """table.md and, per task and budget, the figures, from the runs in runs_dir."""
     runs = load_runs(runs_dir)
     if not runs:
         raise SystemExit(f"report: no runs (config.json + progress.csv) under {runs_dir}")
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, "table.md"), "w") as f:
-        f.write(table_markdown(runs))
-    envs = sorted({r["env"] for r in runs})
-    for env in envs:
-        suffix = "" if len(envs) == 1 else f"_{env}"
-        plot_curves(runs, env, list(STRATEGIES), os.path.join(out, f"curves{suffix}.png"),
-                    f"{env}: evaluation return (Fig. 2)")
-        plot_curves(runs, env, ["pcper", "pc", "per", "uniform"], os.path.join(out, f"ablation{suffix}.png"),
-                    f"{env}: ablation (Fig. 3)")
-        if any(r["replay"] == "pcper" and r["env"] == env for r in runs):
-            plot_diagnostics(runs, env, os.path.join(out, f"diagnostics{suffix}.png"))
+        f.write(table_markdown(runs, fraction, random_dir))
+    table, _, _ = cells(runs, fraction)
+    for env, budget in table:
+        several = len([1 for e, _ in table if e == env]) > 1
+        suffix = ("" if len(table) == 1 else f"_{env}") + (f"_{budget}" if several else "")
+        group = [r for r in runs if r["env"] == env and r["reached"] == budget and r["reached"] >= r["steps"]]
+        present = {r["replay"] for r in group}
+        n = max(len({r["seed"] for r in group if r["replay"] == s}) for s in present)
+        random = random_reference(env, random_dir)
+        plot_curves(group, env, list(STRATEGIES), os.path.join(out, f"curves{suffix}.png"),
+                    f"{env}: evaluation return, {budget} steps, up to {n} seed{'s' * (n != 1)} (Fig. 2)", random)
+        if "pcper" in present and len(present & set(ABLATIONS)) >= 2:
+            plot_curves(group, env, ["pcper", *ABLATIONS], os.path.join(out, f"ablation{suffix}.png"),
+                        f"{env}: ablation, {budget} steps, up to {n} seed{'s' * (n != 1)} (Fig. 3)", random)
+        if present & {"pcper", "pc"}:
+            plot_diagnostics(group, env, os.path.join(out, f"diagnostics{suffix}.png"))
     return out
 
 
@@ -221,10 +427,17 @@ def main(argv=None):
     p.error = lambda message: p.exit(2, f"{p.prog}: error: {message}\n")  # one line, no usage dump
     p.add_argument("runs_dir", help="a folder of run folders (searched recursively)")
     p.add_argument("--out", default=None, help="where to write (default: RUNS_DIR/report)")
+    p.add_argument("--final-fraction", type=float, default=FINAL_FRACTION,
+                   help=f"the final return is the mean of the evaluations in this last fraction of a run's "
+                        f"steps (default: {FINAL_FRACTION})")
+    p.add_argument("--random", default=RANDOM_DIR, help="where the random-play references are "
+                   "(<task>.json, from python run.py random; default: results/random)")
     a = p.parse_args(argv)
     if not os.path.isdir(a.runs_dir):
         p.error(f"{a.runs_dir}: not a folder")
-    out = write_report(a.runs_dir, a.out or os.path.join(a.runs_dir, "report"))
+    if not 0 < a.final_fraction <= 1:
+        p.error(f"--final-fraction must be in (0, 1]; got {a.final_fraction}")
+    out = write_report(a.runs_dir, a.out or os.path.join(a.runs_dir, "report"), a.final_fraction, a.random)
     print(f"report written to {out}", file=sys.stderr)
     return out
 

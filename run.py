@@ -12,6 +12,7 @@ Ctrl-C, SIGTERM or --stop-at stops cleanly with a checkpoint; a checkpoint is al
 the last checkpoint left the run.
 
     python run.py report RUNS_DIR --out DIR         # Table I and the figures from measured runs
+    python run.py random --env spread               # the random-play reference the report draws
 """
 
 import argparse
@@ -36,6 +37,8 @@ from pcper import INDEXES, STRATEGIES, ReplayBuffer
 RESUME_FLAGS = ("--steps", "--stop-at", "--checkpoint-minutes", "--no-progress")
 BUDGETS = {"spread": 400_000, "multiwalker": 300_000, "halfcheetah": 400_000, "hopper": 400_000, "pusher": 300_000}
 
+
+# --- arguments ---------------------------------------------------------------------------------
 
 class Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit status 2, no usage dump or traceback
@@ -86,10 +89,32 @@ def env_option(text):
     return key, {"true": True, "false": False}.get(value.lower(), value)
 
 
+def replay_list(text):
+    """--replay: one strategy, a comma-separated list, or 'all'."""
+    names = list(STRATEGIES) if text == "all" else [t.strip() for t in text.split(",") if t.strip()]
+    unknown = [t for t in names if t not in STRATEGIES]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (choose from {', '.join(STRATEGIES)}, "
+                                         "a comma-separated list of them, or 'all')")
+    return names
+
+
+def seed_list(text):
+    """--seeds: a count K (seeds 0..K-1) or a comma-separated list of seeds."""
+    try:
+        seeds = list(range(int(text))) if "," not in text else [int(t) for t in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a count or a comma-separated list of seeds; got {text!r}")
+    if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"expected at least one distinct seed >= 0; got {text!r}")
+    return seeds
+
+
 def build_parser():
     p = Parser(description=__doc__.split("\n")[0], formatter_class=HelpFormatter, allow_abbrev=False,
                epilog="python run.py report RUNS_DIR [--out DIR] writes Table I and the figures from the runs "
-                      "under RUNS_DIR (python run.py report --help).")
+                      "under RUNS_DIR (python run.py report --help); python run.py random --env TASK measures "
+                      "random play, the report's reference.")
     a = p.add_argument
     a("--env", choices=list(TASKS), default="spread", help="the task")
     a("--env-option", type=env_option, action="append", default=[], metavar="KEY=VALUE",
@@ -222,6 +247,8 @@ def check_env_options(parser, env, options):
                          f"{f'[{low}, {high}]' if high is not None else low}")
 
 
+# --- the run: task, learner, buffer, the loop, checkpoints -------------------------------------
+
 def task_env(args):
     """The run's task; one that refuses its --env-option values raises ValueError naming them."""
     try:
@@ -237,19 +264,25 @@ def episode_seed(seed, episode):
     return (seed * 1_000_003 + episode) % 2**31
 
 
-def evaluate(learner, env, seed, episodes):
-    """Mean over episodes of the per-agent episode return, as (mean over agents, sum over agents)."""
+def episode_returns(policy, env, seed, episodes):
+    """Per-agent returns (episodes, N) of policy(obs) -> actions on the evaluation episodes: the same
+    episodes, by their seeds, at every evaluation."""
     totals = []
     for k in range(episodes):
-        obs, _ = env.reset(seed=episode_seed(seed + 7919, k))  # the same episodes at every evaluation
+        obs, _ = env.reset(seed=episode_seed(seed + 7919, k))
         ret, done = np.zeros(env.n_agents), False
         while not done:
-            actions, _ = learner.act(obs, deterministic=True)
-            obs, _, rew, terminated, truncated = env.step(actions)
+            obs, _, rew, terminated, truncated = env.step(policy(obs))
             ret += rew
             done = terminated or truncated
         totals.append(ret)
-    totals = np.mean(totals, axis=0)
+    return np.array(totals)
+
+
+def evaluate(learner, env, seed, episodes):
+    """The deterministic policy's mean return over the evaluation episodes, as (mean over agents,
+    sum over agents)."""
+    totals = episode_returns(lambda obs: learner.act(obs, deterministic=True)[0], env, seed, episodes).mean(axis=0)
     return float(totals.mean()), float(totals.sum())
 
 
@@ -356,8 +389,8 @@ class Run:
         clock, clock_step = time.perf_counter(), self.step
         self.saved_at = time.monotonic()
         while self.step < stop and not self.stop_requested:
-            # act with the current policy and store what it did, with the snapshot that did it;
-            # before learning starts this is the initial actors (the README's "Departures")
+            # --- act, and store what the policy did with the snapshot psi of the policy that did it;
+            # before learning starts that is the initial actors (the README's "Departures")
             actions, psi = learner.act(self.obs)
             next_obs, next_state, rew, terminated, truncated = self.env.step(actions)
             # next_obs is the real final observation when the episode ends, truncated or not
@@ -366,13 +399,16 @@ class Run:
             self.episode_return += rew
             self.obs, self.state = next_obs, next_state
             self.step += 1
+            # --- episode end: the next episode starts from its own seed
             if terminated or truncated:
                 self.finished.append(self.episode_return)
                 self.episode, self.episode_actions, self.episode_return = self.episode + 1, [], np.zeros(len(rew))
                 self.start_episode()
 
+            # --- learn: one update per environment step, Algorithm 1's replay around it
             if self.step > args.learning_starts:
                 self.learn()
+            # --- evaluate the deterministic policy, log, checkpoint
             if self.step % args.eval_every == 0 or self.step == args.steps:
                 self.last_eval = (self.step, *evaluate(learner, self.eval_env, args.seed, args.eval_episodes))
             if self.step % args.log_every == 0 or self.step == args.steps:
@@ -480,28 +516,131 @@ def truncate_csv(path, step):
         f.writelines(keep)
 
 
-# --- grids ----------------------------------------------------------------------------------------
+# --- one run from the command line -----------------------------------------------------------
 
-def replay_list(text):
-    """--replay: one strategy, a comma-separated list, or 'all'."""
-    names = list(STRATEGIES) if text == "all" else [t.strip() for t in text.split(",") if t.strip()]
-    unknown = [t for t in names if t not in STRATEGIES]
-    if unknown or not names:
-        raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (choose from {', '.join(STRATEGIES)}, "
-                                         "a comma-separated list of them, or 'all')")
-    return names
+def given_flags(parser, argv):
+    """The flags (each by its first long name) that argv sets explicitly."""
+    names = {o: next(n for n in a.option_strings if n.startswith("--"))
+             for a in parser._actions for o in a.option_strings}
+    return sorted({names[t.split("=", 1)[0]] for t in argv if t.split("=", 1)[0] in names})
 
 
-def seed_list(text):
-    """--seeds: a count K (seeds 0..K-1) or a comma-separated list of seeds."""
+def resumed_args(parser, args, argv):
+    """The settings of the run in --resume's folder (its config.json), with --steps and the other
+    RESUME_FLAGS from the command line. Every failure is one line and exit status 2."""
+    run_dir = args.resume
+    extra = [f for f in given_flags(parser, argv) if f not in RESUME_FLAGS + ("--resume",)]
+    if extra:
+        parser.error(f"--resume: {', '.join(extra)} would change the run, whose settings are in its config.json; "
+                     f"with --resume only {', '.join(RESUME_FLAGS)} may be given")
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.isfile(path):
+        parser.error(f"--resume {run_dir}: needs config.json there (a run folder)")
     try:
-        seeds = list(range(int(text))) if "," not in text else [int(t) for t in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a count or a comma-separated list of seeds; got {text!r}")
-    if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
-        raise argparse.ArgumentTypeError(f"expected at least one distinct seed >= 0; got {text!r}")
-    return seeds
+        saved = read_config(path)
+    except (OSError, ValueError) as e:
+        parser.error(f"--resume {run_dir}: config.json cannot be read ({first_line(e)})")
+    expected = single_run_config(build_parser().parse_args(["--steps", "1"]))
+    missing = sorted(set(expected) - set(saved))
+    if missing:
+        parser.error(f"--resume {run_dir}: config.json lacks settings {missing}; it is not a run's config")
+    saved["env_option"] = [tuple(o) for o in saved["env_option"]]
+    resumed = argparse.Namespace(**{**saved, "steps": args.steps or saved["steps"], "stop_at": args.stop_at,
+                                    "checkpoint_minutes": args.checkpoint_minutes, "progress": args.progress,
+                                    "resume": run_dir, "seeds": None, "workers": 1, "ray": None})
+    check_args(parser, resumed)  # a hand-edited config.json gets the same checks as the command line
+    return resumed, saved
 
+
+def train_run(parser, args, argv):
+    """One run, new or resumed, to its budget or a stop request; returns the Run."""
+    args.replay = args.replay[0] if isinstance(args.replay, list) else args.replay
+    if args.resume:
+        args, saved = resumed_args(parser, args, argv)
+        run_dir = args.resume
+    else:
+        check_args(parser, args)
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        run_dir = os.path.join(args.runs_dir, f"{args.env}__{args.replay}__{args.seed}__{stamp}")
+    try:  # everything that can refuse the settings comes before the run folder is made
+        run = Run(args, run_dir)
+    except (TypeError, ValueError, AssertionError) as e:
+        parser.error(str(e) if str(e).startswith("--") else f"cannot start the run with these settings: {first_line(e)}")
+    if not args.resume:
+        os.makedirs(run_dir, exist_ok=False)
+        write_json(os.path.join(run_dir, "config.json"), single_run_config(args))
+    elif os.path.isfile(os.path.join(run_dir, "checkpoint.pt")):
+        try:
+            run.load()
+        except CheckpointError as e:
+            parser.error(f"--resume {run_dir}: {e}")
+        if args.steps < run.step:
+            parser.error(f"--resume {run_dir}: --steps {args.steps} is below the {run.step} steps the run has made")
+        truncate_csv(os.path.join(run_dir, "progress.csv"), run.step)
+        truncate_csv(os.path.join(run_dir, "timing.csv"), run.step)
+    else:  # stopped before its first checkpoint: the same run, from step 0
+        print(f"{run_dir} has no checkpoint: starting the run over there", file=sys.stderr)
+        for name in os.listdir(run_dir):
+            if name in ("progress.csv", "timing.csv", "checkpoint.pt.tmp") or name.startswith("buffer-"):
+                os.remove(os.path.join(run_dir, name))
+    if args.resume and args.steps != saved["steps"]:  # config.json says what the run is now
+        write_json(os.path.join(run_dir, "config.json"), {**saved, "steps": args.steps,
+                                                           "env_option": [list(o) for o in saved["env_option"]]})
+    print(f"run folder: {run_dir} (step {run.step} of {args.steps})", file=sys.stderr)
+
+    # Ctrl-C or SIGTERM asks the loop to stop after the current step, with a checkpoint, so nothing
+    # is left half-written; a second Ctrl-C interrupts at once (a second SIGTERM changes nothing).
+    def request_stop(signum, frame):
+        run.stop_requested = signal.Signals(signum).name
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    previous = {s: signal.signal(s, request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    progress = None
+    if args.progress:
+        from tqdm import tqdm
+        progress = tqdm(total=args.steps, initial=run.step, unit="step", dynamic_ncols=True)
+    try:
+        run.train(progress)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        if progress is not None:
+            progress.close()
+    if run.step < args.steps:
+        why = f" ({run.stop_requested})" if run.stop_requested else ""
+        print(f"stopped at step {run.step}{why}, checkpoint written; continue with: "
+              f"python run.py --resume {run_dir}", file=sys.stderr)
+    else:
+        _, mean, total = run.last_eval
+        print(f"done: {run_dir}: step {run.step}, last evaluation return {mean:.3f} per agent "
+              f"({total:.3f} summed)", file=sys.stderr)
+    return run
+
+
+def read_config(path):
+    """A run's config.json: every setting of the run."""
+    with open(path) as f:
+        config = json.load(f)
+    if not isinstance(config, dict):
+        raise ValueError(f"expected a JSON object of settings; got {type(config).__name__}")
+    return config
+
+
+def write_json(path, data):
+    """Write data to path atomically: a crash leaves the old file or the new one, never half of one."""
+    with open(f"{path}.tmp", "w") as f:
+        json.dump(data, f, indent=1)
+    os.replace(f"{path}.tmp", path)
+
+
+def single_run_config(args):
+    """What config.json records: every setting of one run (not how it was launched)."""
+    launch = ("resume", "stop_at", "checkpoint_minutes", "progress", "seeds", "workers", "ray")
+    config = {k: v for k, v in vars(args).items() if k not in launch}
+    config["env_option"] = [list(o) for o in config["env_option"]]
+    return config
+
+
+# --- grids: every strategy x seed, locally or on Ray -------------------------------------------
 
 def strip_flags(argv, names):
     """argv without the given flags and their values (as --flag VALUE or --flag=VALUE)."""
@@ -545,34 +684,10 @@ def find_run(args):
     return None
 
 
-def read_config(path):
-    """A run's config.json: every setting of the run."""
-    with open(path) as f:
-        config = json.load(f)
-    if not isinstance(config, dict):
-        raise ValueError(f"expected a JSON object of settings; got {type(config).__name__}")
-    return config
-
-
-def write_json(path, data):
-    """Write data to path atomically: a crash leaves the old file or the new one, never half of one."""
-    with open(f"{path}.tmp", "w") as f:
-        json.dump(data, f, indent=1)
-    os.replace(f"{path}.tmp", path)
-
-
 def same_experiment(a, b):
     """Two configs describe the same experiment: the budget may grow, and the folder may have moved."""
     differ_freely = ("steps", "runs_dir")
     return {k: v for k, v in a.items() if k not in differ_freely} == {k: v for k, v in b.items() if k not in differ_freely}
-
-
-def single_run_config(args):
-    """What config.json records: every setting of one run (not how it was launched)."""
-    launch = ("resume", "stop_at", "checkpoint_minutes", "progress", "seeds", "workers", "ray")
-    config = {k: v for k, v in vars(args).items() if k not in launch}
-    config["env_option"] = [list(o) for o in config["env_option"]]
-    return config
 
 
 def run_grid(parser, args, argv):
@@ -674,113 +789,42 @@ def run_on_ray(commands, address, threads):
         ray.shutdown()
 
 
+def random_play(argv):
+    """python run.py random --env TASK: the return of uniform-random actions on the evaluation
+    episodes, written to OUT/<task>.json for the report's random-play reference."""
+    p = Parser(prog="run.py random", description=random_play.__doc__.split("\n")[0])
+    p.add_argument("--env", choices=list(TASKS), required=True, help="the task")
+    p.add_argument("--episodes", type=positive(int), default=200, help="episodes (default: 200)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="the evaluation seed and the actions' (default: 0)")
+    p.add_argument("--out", default=report.RANDOM_DIR, help="the folder for <task>.json (default: results/random)")
+    a = p.parse_args(argv)
+    env, rng = make_env(a.env), np.random.default_rng(a.seed)
+    returns = episode_returns(lambda obs: [rng.uniform(-1, 1, d).astype(np.float32) for d in env.act_dims],
+                              env, a.seed, a.episodes)
+    result = dict(env=a.env, episodes=a.episodes, seed=a.seed,
+                  policy="every action dimension uniform in [-1, 1] (the actor's range), each step",
+                  command=f"python run.py random --env {a.env} --episodes {a.episodes} --seed {a.seed}",
+                  **{"return": {agg: dict(mean=float(r.mean()), std=float(r.std(ddof=1)))
+                                for agg, r in (("mean", returns.mean(1)), ("sum", returns.sum(1)))}})
+    os.makedirs(a.out, exist_ok=True)
+    path = os.path.join(a.out, f"{a.env}.json")
+    write_json(path, result)
+    print(f"random play on {a.env}: {result['return']['mean']['mean']:.3f} per agent over {a.episodes} "
+          f"episodes; written to {path}", file=sys.stderr)
+    return path
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["report"]:
         return report.main(argv[1:])
+    if argv[:1] == ["random"]:
+        return random_play(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     if not args.resume and (len(args.replay) > 1 or args.seeds is not None):
         return run_grid(parser, args, argv)
     return train_run(parser, args, argv).dir
-
-
-def given_flags(parser, argv):
-    """The flags (each by its first long name) that argv sets explicitly."""
-    names = {o: next(n for n in a.option_strings if n.startswith("--"))
-             for a in parser._actions for o in a.option_strings}
-    return sorted({names[t.split("=", 1)[0]] for t in argv if t.split("=", 1)[0] in names})
-
-
-def resumed_args(parser, args, argv):
-    """The settings of the run in --resume's folder (its config.json), with --steps and the other
-    RESUME_FLAGS from the command line. Every failure is one line and exit status 2."""
-    run_dir = args.resume
-    extra = [f for f in given_flags(parser, argv) if f not in RESUME_FLAGS + ("--resume",)]
-    if extra:
-        parser.error(f"--resume: {', '.join(extra)} would change the run, whose settings are in its config.json; "
-                     f"with --resume only {', '.join(RESUME_FLAGS)} may be given")
-    path = os.path.join(run_dir, "config.json")
-    if not os.path.isfile(path):
-        parser.error(f"--resume {run_dir}: needs config.json there (a run folder)")
-    try:
-        saved = read_config(path)
-    except (OSError, ValueError) as e:
-        parser.error(f"--resume {run_dir}: config.json cannot be read ({first_line(e)})")
-    expected = single_run_config(build_parser().parse_args(["--steps", "1"]))
-    missing = sorted(set(expected) - set(saved))
-    if missing:
-        parser.error(f"--resume {run_dir}: config.json lacks settings {missing}; it is not a run's config")
-    saved["env_option"] = [tuple(o) for o in saved["env_option"]]
-    resumed = argparse.Namespace(**{**saved, "steps": args.steps or saved["steps"], "stop_at": args.stop_at,
-                                    "checkpoint_minutes": args.checkpoint_minutes, "progress": args.progress,
-                                    "resume": run_dir, "seeds": None, "workers": 1, "ray": None})
-    check_args(parser, resumed)  # a hand-edited config.json gets the same checks as the command line
-    return resumed, saved
-
-
-def train_run(parser, args, argv):
-    """One run, new or resumed, to its budget or a stop request; returns the Run."""
-    args.replay = args.replay[0] if isinstance(args.replay, list) else args.replay
-    if args.resume:
-        args, saved = resumed_args(parser, args, argv)
-        run_dir = args.resume
-    else:
-        check_args(parser, args)
-        stamp = time.strftime("%Y%m%d-%H%M%S")
-        run_dir = os.path.join(args.runs_dir, f"{args.env}__{args.replay}__{args.seed}__{stamp}")
-    try:  # everything that can refuse the settings comes before the run folder is made
-        run = Run(args, run_dir)
-    except (TypeError, ValueError, AssertionError) as e:
-        parser.error(str(e) if str(e).startswith("--") else f"cannot start the run with these settings: {first_line(e)}")
-    if not args.resume:
-        os.makedirs(run_dir, exist_ok=False)
-        write_json(os.path.join(run_dir, "config.json"), single_run_config(args))
-    elif os.path.isfile(os.path.join(run_dir, "checkpoint.pt")):
-        try:
-            run.load()
-        except CheckpointError as e:
-            parser.error(f"--resume {run_dir}: {e}")
-        if args.steps < run.step:
-            parser.error(f"--resume {run_dir}: --steps {args.steps} is below the {run.step} steps the run has made")
-        truncate_csv(os.path.join(run_dir, "progress.csv"), run.step)
-        truncate_csv(os.path.join(run_dir, "timing.csv"), run.step)
-    else:  # stopped before its first checkpoint: the same run, from step 0
-        print(f"{run_dir} has no checkpoint: starting the run over there", file=sys.stderr)
-        for name in os.listdir(run_dir):
-            if name in ("progress.csv", "timing.csv", "checkpoint.pt.tmp") or name.startswith("buffer-"):
-                os.remove(os.path.join(run_dir, name))
-    if args.resume and args.steps != saved["steps"]:  # config.json says what the run is now
-        write_json(os.path.join(run_dir, "config.json"), {**saved, "steps": args.steps,
-                                                           "env_option": [list(o) for o in saved["env_option"]]})
-    print(f"run folder: {run_dir} (step {run.step} of {args.steps})", file=sys.stderr)
-
-    # Ctrl-C or SIGTERM asks the loop to stop after the current step, with a checkpoint, so nothing
-    # is left half-written; a second Ctrl-C interrupts at once (a second SIGTERM changes nothing).
-    def request_stop(signum, frame):
-        run.stop_requested = signal.Signals(signum).name
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-    previous = {s: signal.signal(s, request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    progress = None
-    if args.progress:
-        from tqdm import tqdm
-        progress = tqdm(total=args.steps, initial=run.step, unit="step", dynamic_ncols=True)
-    try:
-        run.train(progress)
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-        if progress is not None:
-            progress.close()
-    if run.step < args.steps:
-        why = f" ({run.stop_requested})" if run.stop_requested else ""
-        print(f"stopped at step {run.step}{why}, checkpoint written; continue with: "
-              f"python run.py --resume {run_dir}", file=sys.stderr)
-    else:
-        _, mean, total = run.last_eval
-        print(f"done: {run_dir}: step {run.step}, last evaluation return {mean:.3f} per agent "
-              f"({total:.3f} summed)", file=sys.stderr)
-    return run
 
 
 if __name__ == "__main__":

@@ -86,11 +86,14 @@ def test_grid_on_a_local_ray_instance(tmp_path):
     assert (run_dirs / "report" / "table.md").exists()
 
 
-def fake_run(root, env, replay, seed, evals, steps=1000):
-    """A run folder whose evaluations (mean over agents) are `evals`, every 100 steps."""
-    folder = root / f"{env}__{replay}__{seed}__x"
+def fake_run(root, env, replay, seed, evals, steps=None, name=None, zeta_target=0.04):
+    """A run folder whose evaluations (mean over agents) are `evals`, every 100 steps, with a budget
+    of `steps` (default: the steps its evaluations reach, so that it is finished)."""
+    folder = root / (name or f"{env}__{replay}__{seed}__x")
     folder.mkdir(parents=True)
-    (folder / "config.json").write_text(json.dumps(dict(env=env, replay=replay, seed=seed, steps=steps)))
+    steps = 100 * len(evals) if steps is None else steps
+    (folder / "config.json").write_text(json.dumps(dict(env=env, replay=replay, seed=seed, steps=steps,
+                                                        zeta_target=zeta_target)))
     with open(folder / "progress.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["step", "eval_step", "eval_return_mean", "eval_return_sum", "zeta", "zeta_eff",
@@ -98,49 +101,90 @@ def fake_run(root, env, replay, seed, evals, steps=1000):
         for k, value in enumerate(evals):
             for step in (100 * k + 50, 100 * (k + 1)):  # two rows per evaluation, as with --log-every
                 w.writerow([step, 100 * (k + 1), value, 3 * value, 0.1, 0.2, 0.5, 0.05, 40])
+    return folder
 
 
-def test_report_aggregates_last_five_evaluations_over_seeds(tmp_path):
-    # final return per run: the mean of its last 5 evaluations
-    fake_run(tmp_path, "spread", "pcper", 0, [-30, -20, -10, -10, -10, -10, -10])  # final -10
-    fake_run(tmp_path, "spread", "pcper", 1, [-30, -12, -12, -12, -12, -12])       # final -12
-    fake_run(tmp_path, "spread", "uniform", 0, [-20] * 6)
-    fake_run(tmp_path, "spread", "uniform", 1, [-16] * 6)
-    fake_run(tmp_path, "spread", "is", 0, [-25] * 6)
-    table = report.summarize(report.load_runs(tmp_path))
-    assert sorted(table["spread"]["pcper"]) == [-12.0, -10.0]
-    text = report.table_markdown(report.load_runs(tmp_path))
-    assert f"-11.00 ± {np.std([-10, -12], ddof=1):.2f} (n=2)" in text
-    assert "-18.00 ± 2.83 (n=2)" in text and "paper: -8.4 ± 2.1" in text
-    # PC-PER -11 against the strongest baseline, uniform at -18: (-11 - -18) / 18 = +38.9%
-    assert "vs uniform -18.00: +38.9%" in text and "average improvement over the strongest baseline: +38.9%" in text
-
-
-def test_one_seed_gives_no_interval_and_no_std(tmp_path):
-    fake_run(tmp_path, "spread", "pcper", 0, [-10] * 5)
-    fake_run(tmp_path, "spread", "uniform", 0, [-12] * 5)
-    text = report.table_markdown(report.load_runs(tmp_path))
-    assert "-10.00 (n=1)" in text and "±" not in text.split("paper")[0].split("|")[-2]
-    assert "no interval" in text and "clear difference" not in text
-
-
-def test_a_task_without_a_baseline_says_there_is_no_comparison(tmp_path):
-    fake_run(tmp_path, "spread", "pcper", 0, [-10] * 5)
-    fake_run(tmp_path, "spread", "per", 0, [-12] * 5)  # an ablation, not a baseline
-    text = report.table_markdown(report.load_runs(tmp_path))
-    assert "- spread: no comparison" in text and "average improvement" not in text
-
-
-def test_final_return_ignores_evaluations_before_learning_starts(tmp_path):
-    fake_run(tmp_path, "spread", "pcper", 0, [-40, -30, -20, -10])  # evaluations at 100..400
-    (run_dir,) = report.load_runs(tmp_path)
-    run_dir["learning_starts"] = 250
-    assert report.final_return(run_dir, "mean") == -15.0  # the evaluations at 300 and 400
+def test_final_return_is_the_last_tenth_of_the_steps_and_curve_mean_the_whole(tmp_path):
+    fake_run(tmp_path, "spread", "pcper", 0, [-40, -30, -20, -10] + [-8] * 16)  # 20 evaluations, 2000 steps
+    (run_,) = report.load_runs(tmp_path)
+    assert report.final_return(run_, "mean") == -8.0  # the evaluations at 1800, 1900 and 2000
+    assert report.final_return(run_, "mean", fraction=0.9) == pytest.approx((-30 - 20 - 10 - 8 * 16) / 19)
+    assert report.curve_mean(run_, "mean") == pytest.approx((-100 - 8 * 16) / 20)
+    sparse = fake_run(tmp_path, "spread", "per", 0, [-20, -15, -12], steps=300)
+    assert report.final_return(report.load_runs(sparse)[0], "mean") == -12.0  # at least one: the last
 
 
 def test_multiwalker_uses_the_sum_over_agents(tmp_path):
     fake_run(tmp_path, "multiwalker", "pcper", 0, [10] * 5)
-    assert report.summarize(report.load_runs(tmp_path))["multiwalker"]["pcper"] == [30.0]
+    table, _, _ = report.cells(report.load_runs(tmp_path))
+    assert table["multiwalker", 500]["pcper"][0]["final"] == 30.0
+
+
+def test_the_unit_is_the_seed_and_a_cell_holds_one_budget(tmp_path):
+    for seed in range(3):
+        fake_run(tmp_path, "spread", "pcper", seed, [-20, -10 - seed])
+    fake_run(tmp_path, "spread", "pcper", 0, [-20, -5], name="spread__pcper__0__again")  # seed 0 twice
+    fake_run(tmp_path, "spread", "pcper", 3, [-20, -9], steps=5000)  # unfinished
+    fake_run(tmp_path, "spread", "pcper", 0, [-20, -15, -14], name="spread__pcper__0__long")  # a 300-step budget
+    table, unfinished, duplicates = report.cells(report.load_runs(tmp_path))
+    assert sorted(table) == [("spread", 200), ("spread", 300)]  # two budgets, two rows
+    assert sorted(table["spread", 200]["pcper"]) == [0, 1, 2]
+    assert [os.path.basename(r["dir"]) for r in unfinished] == ["spread__pcper__3__x"]
+    assert [tuple(map(os.path.basename, d)) for d in duplicates] == [("spread__pcper__0__again", "spread__pcper__0__x")]
+    text = report.table_markdown(report.load_runs(tmp_path))
+    assert "| spread | 200 |" in text and "| spread | 300 |" in text and "(n=3)" in text
+    assert "Set aside: unfinished runs" in text and "spread__pcper__3__x (200 of 5000)" in text
+    assert "Duplicated seeds, reported once: spread__pcper__0__x (the same seed as spread__pcper__0__again)" in text
+
+
+def grid(tmp_path, ours, theirs, baseline="uniform"):
+    for seed, value in enumerate(ours):
+        fake_run(tmp_path, "spread", "pcper", seed, [-30, value])
+    for seed, value in enumerate(theirs):
+        fake_run(tmp_path, "spread", baseline, seed, [-30, value])
+    return report.table_markdown(report.load_runs(tmp_path), random_dir=str(tmp_path / "none"))
+
+
+def test_words_follow_the_corrected_interval_and_five_seeds(tmp_path):
+    ours, theirs = [-10, -11, -12, -10.5, -11.5], [-20, -21, -22, -20.5, -21.5]
+    assert "vs uniform: +10.00" in grid(tmp_path / "a", ours, theirs) and ": better" in grid(tmp_path / "b", ours, theirs)
+    assert ": worse" in grid(tmp_path / "c", theirs, ours)
+    four = grid(tmp_path / "d", ours[:4], theirs[:4])  # as clear, but four seeds a side
+    assert ": better" not in four and "no detectable difference (n = 4 vs 4)" in four
+    noisy = grid(tmp_path / "e", [-10, -30, -12, -25, -11], [-20, -9, -22, -14, -21])
+    assert "no detectable difference (n = 5 vs 5)" in noisy and ": better" not in noisy
+    one = grid(tmp_path / "f", [-10], [-12])
+    assert "one seed on a side: no interval" in one and ": better" not in one
+
+
+def test_holm_levels_by_hand():
+    adjusted, levels = report.holm_levels(np.array([0.04, 0.01, 0.03]))
+    np.testing.assert_allclose(adjusted, [0.06, 0.03, 0.06])  # 3 x 0.01; max(0.03, 2 x 0.03); max(.., 0.04)
+    np.testing.assert_allclose(levels, [1 - 0.05, 1 - 0.05 / 3, 1 - 0.05 / 2])
+
+
+def test_welch_interval_covers_a_known_difference_about_95_percent_of_grids():
+    rng = np.random.default_rng(0)
+    covered = [low <= 1.0 <= high for low, high in
+               (report.welch(rng.normal(1.0, 1.0, 5), rng.normal(0.0, 2.0, 5), 0.95)[1] for _ in range(200))]
+    assert 0.90 <= np.mean(covered) <= 0.99  # 200 grids: the binomial spread around 0.95 is about 0.015
+
+
+def test_probability_of_improvement_by_hand():
+    assert report.probability_of_improvement([3, 1], [2, 2]) == 0.5
+    assert report.probability_of_improvement([3, 2], [2, 1]) == pytest.approx((1 + 1 + 0.5 + 1) / 4)
+
+
+def test_headline_is_the_papers_average_over_tasks(tmp_path):
+    for seed in range(2):
+        fake_run(tmp_path, "spread", "pcper", seed, [-30, -11 + 2 * seed])   # mean -10
+        fake_run(tmp_path, "spread", "uniform", seed, [-30, -21 + 2 * seed])  # mean -20: +50 %
+        fake_run(tmp_path, "spread", "is", seed, [-30, -26 + 2 * seed])       # weaker: not the strongest
+        fake_run(tmp_path, "hopper", "pcper", seed, [100, 110 + 20 * seed])   # mean 120
+        fake_run(tmp_path, "hopper", "refer", seed, [100, 140 + 20 * seed])   # mean 150: -20 %
+    text = report.table_markdown(report.load_runs(tmp_path))
+    assert "strongest baseline by mean final return: uniform (-20.00)" in text
+    assert "over 2 task(s): +15.0 %" in text and "the paper reports +14.6 %" in text
 
 
 def test_improvement_metric_by_hand():
@@ -149,13 +193,14 @@ def test_improvement_metric_by_hand():
     assert report.improvement(90, 100) == pytest.approx(-0.1)
 
 
-def test_bootstrap_interval_covers_the_true_difference():
-    rng = np.random.default_rng(0)
-    a, b = rng.normal(3, 1, 400), rng.normal(1, 1, 400)
-    low, high = report.bootstrap_interval(a, b)
-    assert low < 2 < high and high - low < 0.5
-    low, high = report.bootstrap_interval([1.0, 2.0, 3.0], [1.5, 2.5, 2.0])
-    assert low < 0 < high  # three noisy seeds each: not a clear difference
+def test_random_play_is_measured_and_read_by_the_report(tmp_path):
+    path = run.main(["random", "--env", "spread", "--episodes", "3", "--out", str(tmp_path / "random")])
+    with open(path) as f:
+        measured = json.load(f)
+    assert measured["episodes"] == 3 and measured["return"]["mean"]["mean"] < -5  # about -27 per agent
+    fake_run(tmp_path / "runs", "spread", "pcper", 0, [-20, -15])
+    text = report.table_markdown(report.load_runs(tmp_path / "runs"), random_dir=str(tmp_path / "random"))
+    assert f"{measured['return']['mean']['mean']:.2f} ± " in text and "(3 episodes)" in text
 
 
 def test_report_writes_every_figure(tmp_path):
@@ -167,6 +212,13 @@ def test_report_writes_every_figure(tmp_path):
     for name in ("curves.png", "ablation.png", "diagnostics.png"):
         with open(os.path.join(out, name), "rb") as f:
             assert f.read(8) == b"\x89PNG\r\n\x1a\n" and os.path.getsize(os.path.join(out, name)) > 10_000
+
+
+def test_no_ablation_figure_with_fewer_than_two_parts(tmp_path):
+    for replay in ("pcper", "uniform", "is"):
+        fake_run(tmp_path / "runs", "spread", replay, 0, [-20, -15])
+    out = report.write_report(str(tmp_path / "runs"), str(tmp_path / "out"))
+    assert sorted(os.listdir(out)) == ["curves.png", "diagnostics.png", "table.md"]
 
 
 def test_a_strategy_keeps_its_colour_in_both_figures(tmp_path, monkeypatch):
@@ -182,6 +234,12 @@ def test_a_strategy_keeps_its_colour_in_both_figures(tmp_path, monkeypatch):
     fig2, fig3 = colours
     assert fig2["pcper (n=1)"] == fig3["pcper (n=1)"] and fig2["uniform (n=1)"] == fig3["uniform (n=1)"]
     assert len(set(fig2.values())) == 3
+
+
+def test_bad_final_fraction_is_one_line(capsys, tmp_path):
+    with pytest.raises(SystemExit) as stop:
+        run.main(["report", str(tmp_path), "--final-fraction", "0"])
+    assert stop.value.code == 2 and "--final-fraction must be in (0, 1]" in capsys.readouterr().err
 
 
 def test_report_of_an_empty_folder_says_so(tmp_path):
