@@ -157,6 +157,13 @@ def test_words_follow_the_corrected_interval_and_five_seeds(tmp_path):
     assert "one seed on a side: no interval" in one and ": better" not in one
 
 
+def test_verdict_at_its_boundaries():
+    assert report.verdict(1e-9, 1.0, 5, 5) == "better" and report.verdict(-1.0, -1e-9, 5, 7) == "worse"
+    assert report.verdict(0.0, 1.0, 5, 5) == "no detectable difference (n = 5 vs 5)"  # 0 is inside
+    assert report.verdict(-1.0, 0.0, 5, 5) == "no detectable difference (n = 5 vs 5)"
+    assert report.verdict(1.0, 2.0, 4, 9) == "no detectable difference (n = 4 vs 9)"  # too few seeds
+
+
 def test_holm_levels_by_hand():
     adjusted, levels = report.holm_levels(np.array([0.04, 0.01, 0.03]))
     np.testing.assert_allclose(adjusted, [0.06, 0.03, 0.06])  # 3 x 0.01; max(0.03, 2 x 0.03); max(.., 0.04)
