@@ -101,10 +101,16 @@ def bench_replay(sizes, iters, rounds=5):
     cases take turns, rounds times, so a drift in the machine's speed touches all of them alike."""
     cases = {"uniform sample(128)": ("uniform", dict(controller=False, update=False)),
              "per sample + priorities": ("per", dict(controller=False, drift=False)),  # the sum tree alone
-             "per iteration": ("per", {}), "pcper iteration": ("pcper", {})}
+             "per iteration": ("per", {}), "pcper iteration": ("pcper", {}),
+             "pcper, 1 % drift > top rung": ("pcper far", {})}
     print(f"{'rows':>9} {'case':<28} {'median us':>10} {'x uniform':>10}")
     for rows in sizes:
         bufs = {strategy: filled_buffer(strategy, rows) for strategy in ("uniform", "per", "pcper")}
+        # rows whose drift is beyond the ladder's top radius: cached at the top, the sampler stays fast
+        bufs["pcper far"] = far = filled_buffer("pcper", rows)
+        idx = np.arange(0, rows, 100)
+        far.update_drift(idx, [dict(mean=far.record[idx, sl] + 1e6, log_std=far.record[idx, ls])
+                               for sl, ls in zip(far._agent_slices["mean"], far._agent_slices["log_std"])])
         for strategy, flags in cases.values():  # warm caches and let zeta settle
             time_loop(bufs[strategy], iters // 10, **flags)
         times = {case: [] for case in cases}

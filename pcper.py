@@ -180,14 +180,19 @@ def sample_indices(priority, window, batch_size, rng):
 class Ladder:
     """The radii zeta_0 kappa^k of Algorithm 1's controller; the whole number k is the rung.
 
-    Rungs -R..R are tabulated in `zetas` (zeta_0 1e-8 .. 1e8, at most 30 rungs a side). A row's
-    bucket is the index of the lowest tabulated radius at or above its drift (2R + 1 above them all).
+    Rungs -R..R are tabulated in `zetas`: zeta_0 1e-8 .. zeta_0 1e8 for kappa >= 1.36; for a smaller
+    kappa at most 60 rungs a side, so the table spans kappa^+-60 (kappa = 1.1: about x304 either
+    way). A row's bucket is the index of the lowest tabulated radius at or above its drift. `top`
+    is the largest radius as float32: the buffer caches no drift above it, so the top rung's window
+    holds every row and the sampler never leaves the table for a row that drifted far.
     """
 
     def __init__(self, zeta_0, kappa):
         self.zeta_0, self.kappa = zeta_0, kappa
-        self.R = min(30, math.ceil(8 * math.log(10) / math.log(kappa)))
+        self.R = min(60, math.ceil(8 * math.log(10) / math.log(kappa)))  # buckets fit int8
         self.zetas = zeta_0 * kappa ** np.arange(-self.R, self.R + 1, dtype=np.float64)
+        top = np.float32(self.zetas[-1])
+        self.top = top if top <= self.zetas[-1] else np.nextafter(top, np.float32(0))
 
     def zeta(self, rung):
         i = rung + self.R
@@ -212,11 +217,32 @@ class Ladder:
         return np.searchsorted(self.zetas, drift).astype(np.int8)
 
 
+class Measured:
+    """Which stored rows' cached drift has been measured. A new row holds the placeholder drift 0
+    until its first refresh or replay; the clamp safeguard looks past placeholders."""
+
+    def __init__(self, capacity):
+        self.flags = np.zeros(capacity, bool)
+        self.unmeasured = 0  # stored rows not measured yet
+
+    def added(self, rows, size_before):
+        """rows (m,), distinct, now hold new transitions; those below size_before were overwritten."""
+        counted = (rows < size_before) & ~self.flags[rows]  # overwritten placeholders, counted already
+        self.unmeasured += len(rows) - int(counted.sum())
+        self.flags[rows] = False
+
+    def measure(self, rows):
+        """rows (m,), distinct, have just had their drift computed."""
+        self.unmeasured -= int(np.count_nonzero(~self.flags[rows]))
+        self.flags[rows] = True
+
+
 # Both indexes answer the same questions about the rows stored (n of them), for the window at a rung
 # (`ladder` None: the strategy has no window, and every stored row is in it):
 #   set(rows, priority)          rows (m,) unique, whose drift the storage has just written
 #   count(rung, n)               rows in the window
-#   held(n)                      the lowest and highest rungs of the stored rows' buckets
+#   held(n, measured)            the lowest and highest rungs of the stored rows' buckets, the lowest
+#                                among rows whose drift has been measured (see Measured)
 #   rung_holding(m, rung, n)     the rung the window is widened to so that it holds m rows
 #   sample(rung, n, B, rng)      B i.i.d. rows, P = p / sum of p over the window
 #   probabilities(rung, n)       that P per row (n,)
@@ -242,9 +268,10 @@ class FlatIndex:
     def count(self, rung, n):
         return int(np.count_nonzero(self.window(rung, n)))
 
-    def held(self, n):
+    def held(self, n, measured):
         drift, ladder = self.drift[:n], self.ladder
-        low = min(max(ladder.rung_at_least(float(drift.min())), -ladder.R), ladder.R + 1)
+        lowest = drift[measured.flags[:n]].min() if measured.unmeasured < n else drift.min()
+        low = min(max(ladder.rung_at_least(float(lowest)), -ladder.R), ladder.R + 1)
         return low, max(ladder.rung_at_least(float(drift.max())), -ladder.R)
 
     def rung_holding(self, m, rung, n):
@@ -368,9 +395,11 @@ class LadderIndex:
             return int(self._count[:level + 1].sum())
         return int(np.count_nonzero(consistency_window(self.drift[:n], self.ladder.zeta(rung))))
 
-    def held(self, n):
+    def held(self, n, measured):
         held = np.flatnonzero(self._count[:self._n_buckets])
-        low = int(held[0]) - self.ladder.R
+        # placeholders (drift 0, never measured) sit in bucket 0: skip it if they are all it holds
+        only_placeholders = 0 < measured.unmeasured == self._count[0] and len(held) > 1
+        low = int(held[1 if only_placeholders else 0]) - self.ladder.R
         high = (int(held[-1]) - self.ladder.R if held[-1] < len(self.ladder.zetas)
                 else self.ladder.rung_at_least(float(self.drift[:n].max())))
         return low, high
@@ -716,6 +745,7 @@ class ReplayBuffer:
         self._stamps = np.zeros((self.capacity, 2), np.int64)
         self.added_at, self.drift_at = self._stamps[:, 0], self._stamps[:, 1]
         self._slot = np.zeros(self.capacity, np.int32)  # scratch for de-duplicating a batch, see _distinct
+        self.measured = Measured(self.capacity)
         self.ladder = Ladder(self.zeta_target, self.kappa)
         self.index = INDEXES[index](self.capacity, self.ladder if self.windowed else None, self.drift,
                                     beta0 is not None)
@@ -774,6 +804,7 @@ class ReplayBuffer:
             self._far_count -= self.far[rows].sum(axis=0)
             self.far[rows] = False
         self.drift[rows] = 0.0
+        self.measured.added(rows, self.size)
         self.index.set(rows, np.full(n, self.max_priority if self.prioritized else 1.0))
         self.drift_at[rows] = self.n_updates
         self.added_at[rows] = self.n_added + np.arange(n)
@@ -817,8 +848,12 @@ class ReplayBuffer:
                                  "beyond float32's range: nothing was written")
             self.max_priority = max(self.max_priority, float(priority.max()))
         if drift is not None:
-            self.drift[idx] = drift  # a row drawn twice gets the same drift: same snapshot, same policy
+            # a row drawn twice gets the same drift (same snapshot, same policy); a windowed buffer
+            # caches at most the ladder's top radius, so that the top rung's window holds every row
+            self.drift[idx] = np.minimum(drift, self.ladder.top) if self.windowed else drift
             self.drift_at[idx] = self.n_updates
+            if self.windowed:
+                self.measured.measure(rows)
         if new_priority or new_bucket:  # otherwise nothing the sampler reads has changed
             self.index.set(rows, priority if new_priority else self.priority[rows])
         return drift
@@ -913,7 +948,7 @@ class ReplayBuffer:
         moved = adapt_radius(self.zeta, median, self.zeta_target, self.kappa)
         self.rung += (moved > self.zeta) - (moved < self.zeta)
         if self.clamp_zeta:
-            low, high = self.index.held(self.size)
+            low, high = self.index.held(self.size, self.measured)
             clamped = min(max(self.rung, low), high)
             self._last["clamped"] = clamped != self.rung
             self.rung = clamped
@@ -981,7 +1016,7 @@ class ReplayBuffer:
         """Write the whole state to one .npz, atomically: a crash mid-write leaves the old file."""
         n = self.size
         arrays = dict(record=self.record[:n], drift=self.drift[:n], added_at=self.added_at[:n],
-                      drift_at=self.drift_at[:n], **self.index.arrays(n))
+                      drift_at=self.drift_at[:n], measured=self.measured.flags[:n], **self.index.arrays(n))
         if self.far is not None:
             arrays.update(far=self.far[:n], far_count=self._far_count)
         settings = [p for p in inspect.signature(ReplayBuffer).parameters if p != "seed"]
@@ -1009,6 +1044,8 @@ class ReplayBuffer:
             n = meta["scalars"]["size"]
             for name in ("record", "drift", "added_at", "drift_at"):
                 getattr(buf, name)[:n] = f[name]
+            buf.measured.flags[:n] = f["measured"]
+            buf.measured.unmeasured = n - int(buf.measured.flags[:n].sum())
             buf.index.restore(f, n)
             if buf.far is not None:
                 buf.far[:n], buf._far_count[:] = f["far"], f["far_count"]

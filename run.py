@@ -24,6 +24,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 
 import numpy as np
 import torch
@@ -319,7 +320,7 @@ class Run:
         self.episode_return = np.zeros(e.n_agents)
         self.finished = []  # per-agent returns of episodes finished since the last row
         self.last_eval = (None, None, None)
-        self.losses, self.dropped, self.diagnostics = [], [], []
+        self.losses, self.dropped, self.diagnostics, self.fidelity = [], [], [], []
         self.stop_requested = None  # the name of the signal that asked the loop to stop
         self.saved_step = None
 
@@ -332,7 +333,7 @@ class Run:
         self.buffer.save(os.path.join(self.dir, buffer_file))
         state = dict(step=self.step, episode=self.episode, episode_actions=self.episode_actions, buffer_file=buffer_file,
                      episode_return=self.episode_return, finished=self.finished, last_eval=self.last_eval,
-                     losses=self.losses, dropped=self.dropped, diagnostics=self.diagnostics,
+                     losses=self.losses, dropped=self.dropped, diagnostics=self.diagnostics, fidelity=self.fidelity,
                      learner=self.learner.checkpoint(), torch_rng=torch.get_rng_state(),
                      cuda_rng=torch.cuda.get_rng_state_all() if self.on_cuda() else None,
                      buffer_added=self.buffer.n_added)
@@ -368,8 +369,12 @@ class Run:
         torch.set_rng_state(state["torch_rng"])
         if state.get("cuda_rng") is not None and self.on_cuda():
             torch.cuda.set_rng_state_all(state["cuda_rng"])
-        for key in ("step", "episode", "episode_actions", "episode_return", "finished", "last_eval", "losses",
-                    "dropped", "diagnostics"):
+        keys = ("step", "episode", "episode_actions", "episode_return", "finished", "last_eval", "losses",
+                "dropped", "diagnostics", "fidelity")
+        if set(keys) - set(state):
+            raise CheckpointError(f"{self.dir}/checkpoint.pt was written by another version of run.py "
+                                  f"(it lacks {sorted(set(keys) - set(state))})")
+        for key in keys:
             setattr(self, key, state[key])
         self.saved_step = self.step
 
@@ -431,6 +436,7 @@ class Run:
         buf, learner = self.buffer, self.learner
         buf.update_radius()
         batch = buf.sample(self.args.batch_size)
+        cached = buf.drift[batch.idx]  # the drift the window chose these rows by
         mask = None
         if self.args.strict_window:
             _, psi_now = learner.act(batch.obs, deterministic=True)  # every agent in one stacked pass
@@ -438,7 +444,11 @@ class Run:
             self.dropped.append(1.0 - float(mask.mean()))
         refer = self.args.replay == "refer"
         out = learner.update(batch, weights=batch.weights, mask=mask, far_fraction=buf.far_fraction() if refer else None)
-        buf.update(batch.idx, td_error=out["td_error"], psi_new=None if mask is not None else out["psi_new"])
+        fresh = buf.update(batch.idx, td_error=out["td_error"], psi_new=None if mask is not None else out["psi_new"])
+        if mask is not None:  # consistent() has just refreshed the batch's drift
+            fresh = buf.drift[batch.idx]
+        self.fidelity.append([*window_fidelity(cached, fresh, buf.zeta_eff),
+                              *(float(p["log_std"].mean()) for p in out["psi_new"])])
         if refer:
             buf.set_far(batch.idx, out["far"])
         if buf.windowed:  # only pc and pcper read the cached drift of rows they did not just replay
@@ -463,6 +473,15 @@ class Run:
                    drift_staleness=s["sample_drift_staleness"],
                    strict_dropped=float(np.mean(self.dropped)) if self.dropped else None)
         row.update({f"alpha_{i}": float(a) for i, a in enumerate(alphas)})
+        with np.errstate(all="ignore"), warnings.catch_warnings():  # a column of nan (no drift yet) stays nan
+            warnings.simplefilter("ignore", RuntimeWarning)
+            fidelity = np.nanmean(self.fidelity, axis=0) if self.fidelity else [None] * (2 + self.env.n_agents)
+        row.update({f"log_std_{i}": v for i, v in enumerate(fidelity[2:])})
+        if self.buffer.windowed:  # how faithful the window is: see the README's progress.csv columns
+            n = self.buffer.size
+            p10, p50, p90 = (float(p) for p in np.percentile(self.buffer.drift[:n], [10, 50, 90]))
+            row.update(window_rows=s["window_size"], window_violation=fidelity[0], drift_lag=fidelity[1],
+                       drift_p10=p10, drift_p50=p50, drift_p90=p90)
         if self.args.replay == "is":  # the weights over the rows since the last row, mean over agents
             d = np.mean(self.diagnostics, axis=0) if self.diagnostics else [None] * 3
             row.update(is_weight_mean=d[0], is_weight_max=d[1], is_ess=d[2])
@@ -483,7 +502,7 @@ class Run:
             if new:
                 f.write("step,seconds,steps_per_s\n")
             f.write(f"{self.step},{elapsed:.3f},{steps / max(elapsed, 1e-9):.2f}\n")
-        self.finished, self.losses, self.dropped, self.diagnostics = [], [], [], []
+        self.finished, self.losses, self.dropped, self.diagnostics, self.fidelity = [], [], [], [], []
 
     def postfix(self):
         s = self.buffer.stats()
@@ -492,6 +511,16 @@ class Run:
         if self.buffer.windowed:
             text += f" zeta {s['zeta']:.3g} window {s['window_frac']:.2f}"
         return text
+
+
+def window_fidelity(cached, fresh, zeta_eff):
+    """Definition 1 on a replayed batch: the fraction of rows whose drift against the policy now,
+    fresh (B,), is above the radius zeta_eff they were sampled under, and the median of
+    cached / fresh drift over the rows with fresh drift > 0 (nan without any)."""
+    violation = float(np.mean(fresh > zeta_eff))
+    moved = fresh > 0
+    lag = float(np.median(cached[moved] / fresh[moved])) if moved.any() else float("nan")
+    return violation, lag
 
 
 class CheckpointError(Exception):

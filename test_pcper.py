@@ -10,7 +10,7 @@ from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, pr
 from hypothesis.extra import numpy as hnp
 
 import pcper
-from pcper import (ReplayBuffer, adapt_radius, consistency_window, gaussian_kl, l2_drift, policy_drift,
+from pcper import (Ladder, ReplayBuffer, adapt_radius, consistency_window, gaussian_kl, l2_drift, policy_drift,
                    sample_indices, td_priority)
 
 settings.register_profile("repo", deadline=None, derandomize=True, max_examples=60)
@@ -820,3 +820,29 @@ class FlatAgainstLadder(RuleBasedStateMachine):
 FlatAgainstLadder.TestCase.settings = settings(max_examples=150, stateful_step_count=50, deadline=None,
                                                derandomize=True)
 test_flat_and_ladder_index_agree = FlatAgainstLadder.TestCase
+
+
+def test_lower_clamp_looks_past_placeholder_drift():
+    # 50 rows measured at drift 1.0, then 50 new rows whose drift 0 is only a placeholder
+    buf = buffer_with(np.ones(50), np.ones(50), capacity=100, zeta_target=40.0)  # median 1 < 0.5 target
+    buf.add(**transitions(50, (3,), (1,), 2, kind="deterministic", mu=0.0))
+    for _ in range(60):
+        buf.update_radius()
+    assert buf.zeta >= 1.0 and buf.zeta == buf.ladder.zeta(buf.ladder.rung_at_least(1.0))
+    assert buf.measured.unmeasured == 50
+
+
+def test_drift_beyond_the_ladder_is_cached_at_its_top():
+    buf = buffer_with(np.array([0.01, 1e12, 1e12, 1e12]), np.ones(4), zeta_target=0.04)
+    assert (buf.drift[1:] == buf.ladder.top).all() and buf.ladder.top <= buf.ladder.zetas[-1]
+    for _ in range(100):  # the median is far above the target: zeta climbs, and stops at the top rung
+        buf.update_radius()
+    buf.sample(4)
+    assert buf.rung == buf.ladder.R and buf.stats()["window_size"] == 4
+
+
+def test_ladder_span_is_as_documented():
+    assert Ladder(0.04, 3.0).zetas[[0, -1]] == pytest.approx([0.04 / 3 ** 17, 0.04 * 3 ** 17])
+    assert 0.04 * 3 ** 17 >= 0.04 * 1e8
+    small = Ladder(0.04, 1.1)
+    assert small.R == 60 and small.zetas[-1] == pytest.approx(0.04 * 1.1 ** 60)
