@@ -13,7 +13,8 @@ Four parts:
   run.py's Run.learn does besides the MASAC update, plus the step's add) as a fraction of that update,
   by buffer size and agent count; the drift refresh's cost and the staleness it leaves; and run.py's
   training loop in steps per second per strategy; and the flat index's pcper iteration against
-  the ladder's, by buffer size (also alone: --only flat);
+  the ladder's, by buffer size (also alone: --only flat; the replay side's share at 1e6 rows and 3
+  agents alone: --only share);
 - checkpoint: the size of run.py's checkpoint files and the time to write and read them, by rows
   stored in a buffer of the paper's capacity."""
 
@@ -503,7 +504,7 @@ def main():
     parser.add_argument("--iters", type=int, default=3000, help="timed iterations per replay case")
     parser.add_argument("--out", default=None, help="where cost.md and cost.png go (default: results; "
                         "none with --quick)")
-    parser.add_argument("--only", choices=["replay", "masac", "cost", "flat", "checkpoint"], default=None,
+    parser.add_argument("--only", choices=["replay", "masac", "cost", "share", "flat", "checkpoint"], default=None,
                         help="run one section")
     args = parser.parse_args()
     out = args.out or (None if args.quick else "results")
@@ -513,6 +514,9 @@ def main():
         bench_masac(*((5, 64) if args.quick else (100, 256)))
     if args.only in (None, "cost"):
         bench_cost(args.quick, out)
+    if args.only == "share":  # the first table of cost, at 1e6 rows and 3 agents alone
+        torch.set_num_threads(1)
+        bench_overhead([10_000] if args.quick else [1_000_000], [3], 32 if args.quick else 208, 64 if args.quick else 256)
     if args.only == "flat":  # also part of cost
         bench_flat([10_000] if args.quick else [10_000, 100_000, 1_000_000], 50 if args.quick else 2000)
     if args.only in (None, "checkpoint"):

@@ -8,6 +8,7 @@ Algorithm 1 of the paper, line by line:
     C(tau) = 1/N sum_i d_i(tau)            policy_drift
     C-bar_t = median C(tau) over B         median_drift
     zeta_{t+1} = kappa zeta_t, zeta_t / kappa or zeta_t       adapt_radius
+        (controllers beyond the paper, with a fixed point: quantile_radius, consistency_radius)
     W_t = {tau in B : C(tau) <= zeta_t}    consistency_window
     p(tau) = (delta(tau) + eps)^alpha      td_priority
     P(tau) = p(tau) / sum_{W_t} p          sample_indices
@@ -65,6 +66,12 @@ POLICY_KINDS = {
     "gaussian": (("mean", "log_std", "u"), ("mean", "log_std")),
     "deterministic": (("mu",), ("mu",)),
 }
+
+# How zeta moves: Algorithm 1's open-loop rule, or one of two controllers with a fixed point
+CONTROLLERS = ("paper", "quantile", "consistency")
+# the consistency controller's default target: half the median cached drift of Simple Spread buffers
+# at 10k steps (2.1 over five MASAC runs); the paper's 0.04 is far below any drift there
+CONSISTENCY_TARGET = 1.0
 
 FAN = 32  # rows per block, and children per node of the ladder index's hierarchy
 TOP = 1024  # the hierarchy stops once a level has at most this many nodes (one cumsum draws there)
@@ -150,6 +157,25 @@ def median_drift(drift, median_rows, rng):
     return float(sub[len(sub) // 2])
 
 
+def consistency_radius(zeta, window_median, zeta_target, kappa):
+    """The closed-loop controller (a departure): zeta / kappa if the median drift inside the window
+    is above 1.5 target, * kappa if below 0.5 target. Its fixed point is a window whose median drift
+    is about zeta_target: a trust region on the replayed data, Definition 2's sense."""
+    if window_median > 1.5 * zeta_target:
+        return zeta / kappa
+    if window_median < 0.5 * zeta_target:
+        return zeta * kappa
+    return zeta
+
+
+def quantile_radius(drift, window_frac, zetas):
+    """The quantile controller (a departure): the smallest radius in zetas (ascending) whose window
+    holds at least window_frac of the rows: drift (n,) -> float (the largest radius if none does)."""
+    need = math.ceil(window_frac * len(drift))
+    held = np.searchsorted(np.sort(drift), zetas, side="right")  # rows with drift <= each radius
+    return float(zetas[min(int(np.searchsorted(held, need)), len(zetas) - 1)])
+
+
 def consistency_window(drift, zeta):
     """W_t as a mask: drift (n,) -> (n,) bool, True where C(tau) <= zeta."""
     # np.float64: NumPy 2 would otherwise round a Python float to float32 drift's precision
@@ -178,25 +204,27 @@ def sample_indices(priority, window, batch_size, rng):
 # ---------------------------------------------------------------------------------------------
 
 class Ladder:
-    """The radii zeta_0 kappa^k of Algorithm 1's controller; the whole number k is the rung.
+    """The radii zeta_0 kappa^(k / steps) the controllers reach; the whole number k is the rung.
+    Algorithm 1's controller moves steps rungs at a time (a factor kappa); steps > 1 gives the
+    quantile controller a finer ladder.
 
-    Rungs -R..R are tabulated in `zetas`: zeta_0 1e-8 .. zeta_0 1e8 for kappa >= 1.36; for a smaller
-    kappa at most 60 rungs a side, so the table spans kappa^+-60 (kappa = 1.1: about x304 either
-    way). A row's bucket is the index of the lowest tabulated radius at or above its drift. `top`
+    Rungs -R..R are tabulated in `zetas`: zeta_0 1e-8 .. zeta_0 1e8 while that takes at most 60
+    rungs a side, else kappa^(+-60 / steps) (kappa = 1.1, steps 1: about x304 either way). A row's
+    bucket is the index of the lowest tabulated radius at or above its drift. `top`
     is the largest radius as float32: the buffer caches no drift above it, so the top rung's window
     holds every row and the sampler never leaves the table for a row that drifted far.
     """
 
-    def __init__(self, zeta_0, kappa):
-        self.zeta_0, self.kappa = zeta_0, kappa
-        self.R = min(60, math.ceil(8 * math.log(10) / math.log(kappa)))  # buckets fit int8
-        self.zetas = zeta_0 * kappa ** np.arange(-self.R, self.R + 1, dtype=np.float64)
+    def __init__(self, zeta_0, kappa, steps=1):
+        self.zeta_0, self.kappa, self.steps = zeta_0, kappa, steps
+        self.R = min(60, math.ceil(steps * 8 * math.log(10) / math.log(kappa)))  # buckets fit int8
+        self.zetas = zeta_0 * kappa ** (np.arange(-self.R, self.R + 1, dtype=np.float64) / steps)
         top = np.float32(self.zetas[-1])
         self.top = top if top <= self.zetas[-1] else np.nextafter(top, np.float32(0))
 
     def zeta(self, rung):
         i = rung + self.R
-        return float(self.zetas[i]) if 0 <= i < len(self.zetas) else self.zeta_0 * self.kappa ** rung
+        return float(self.zetas[i]) if 0 <= i < len(self.zetas) else self.zeta_0 * self.kappa ** (rung / self.steps)
 
     def tabulated(self, rung):
         return -self.R <= rung <= self.R
@@ -205,7 +233,7 @@ class Ladder:
         """The lowest rung whose radius is >= d."""
         if d <= 0:
             return -self.R
-        k = math.ceil(math.log(d / self.zeta_0) / math.log(self.kappa))
+        k = math.ceil(self.steps * math.log(d / self.zeta_0) / math.log(self.kappa))
         while self.zeta(k) < d:
             k += 1
         while self.zeta(k - 1) >= d:
@@ -697,7 +725,10 @@ class ReplayBuffer:
     call (refresh_rows per call on average; "all": every row): one larger pass every few updates
     costs far less than many small ones and bounds staleness the same way. median_rows: the random
     subset the controller takes the median over. index: "ladder" (fast) or "flat" (Algorithm 1 as
-    written, O(|B|) per sample); both sample from the same distribution. seed: int, None or
+    written, O(|B|) per sample); both sample from the same distribution. controller: "paper"
+    (adapt_radius), "quantile" (quantile_radius with window_frac) or "consistency"
+    (consistency_radius). age_refresh: also re-measure each row at ages 1, 2, 4, ... (see
+    _aged_rows). ladder_steps: rungs per factor kappa (see Ladder). seed: int, None or
     np.random.Generator.
 
     Per learner update: update_radius; sample; update (the batch's TD error and fresh snapshot);
@@ -712,8 +743,14 @@ class ReplayBuffer:
     def __init__(self, obs_dims, act_dims, state_dim, capacity, kind="gaussian", strategy="pcper",
                  zeta_target=0.04, kappa=3.0, alpha=0.6, eps=1e-6, beta0=None, beta_steps=1_000_000,
                  min_window=None, clamp_zeta=True, refresh_rows=32, refresh_every=32, median_rows=4096,
-                 index="ladder", seed=None):
+                 index="ladder", controller="paper", window_frac=0.25, age_refresh=True, ladder_steps=1,
+                 seed=None):
         _check_settings(strategy, kind, obs_dims, act_dims, zeta_target, kappa, alpha, eps, beta0, refresh_rows, index)
+        if controller not in CONTROLLERS or not (isinstance(window_frac, (int, float)) and 0 < window_frac <= 1):
+            raise ValueError(f"controller must be one of {list(CONTROLLERS)} and window_frac in (0, 1]; "
+                             f"got {controller!r}, {window_frac!r}")
+        self.controller, self.window_frac, self.age_refresh = controller, float(window_frac), bool(age_refresh)
+        self.ladder_steps = _check_int("ladder_steps", ladder_steps, 1)
         self.obs_dims = [_check_int("obs_dims[i]", d, 1) for d in obs_dims]
         self.act_dims = [_check_int("act_dims[i]", d, 1) for d in act_dims]
         self.state_dim = _check_int("state_dim", state_dim, 1)
@@ -746,7 +783,7 @@ class ReplayBuffer:
         self.added_at, self.drift_at = self._stamps[:, 0], self._stamps[:, 1]
         self._slot = np.zeros(self.capacity, np.int32)  # scratch for de-duplicating a batch, see _distinct
         self.measured = Measured(self.capacity)
-        self.ladder = Ladder(self.zeta_target, self.kappa)
+        self.ladder = Ladder(self.zeta_target, self.kappa, self.ladder_steps)
         self.index = INDEXES[index](self.capacity, self.ladder if self.windowed else None, self.drift,
                                     beta0 is not None)
         # ReF-ER's far-policy flag per row and agent, refreshed when the row is sampled (new rows
@@ -758,7 +795,8 @@ class ReplayBuffer:
         self.size = self.ptr = self.n_added = self.n_updates = 0
         self.max_priority = 1.0
         self.rung = 0  # zeta_t = zeta_0 kappa^rung
-        self._refresh_cursor, self._refresh_calls = 0, 0
+        self._refresh_cursor, self._refresh_calls, self._aged_at = 0, 0, 0
+        self._batch_size = 1  # the last sample's, for the clamp
         self._last = dict(median_drift=float("nan"), rung_eff=0, clamped=False,
                           sample_age=float("nan"), sample_staleness=float("nan"))
 
@@ -915,23 +953,43 @@ class ReplayBuffer:
         psi_fn(per-agent list of obs) -> per-agent list of psi dicts, called once for all agents
         (a learner whose actors are stacked makes one pass instead of N).
         rows: which rows, now (default: on every refresh_every-th call, the next round-robin chunk of
-        refresh_rows * refresh_every rows, or all of them; nothing on the other calls).
+        refresh_rows * refresh_every rows, or all of them, and with age_refresh the rows whose age
+        has passed a power of two since the last such call; nothing on the other calls).
         """
         if rows is None:
             self._refresh_calls += 1
-            if not self.size or self.refresh_rows == 0 or self._refresh_calls % self.refresh_every:
+            if not self.size or self._refresh_calls % self.refresh_every:
                 return
-            m = self.size if self.refresh_rows == "all" else self.refresh_rows * self.refresh_every
-            if m >= self.size:
-                rows = np.arange(self.size)
-            else:
-                rows = (self._refresh_cursor + np.arange(m)) % self.size
-                self._refresh_cursor = int(rows[-1] + 1) % self.size
+            rows = np.concatenate([self._round_robin_rows(), self._aged_rows()]) if self.age_refresh \
+                else self._round_robin_rows()
+            rows = np.unique(rows) if self.age_refresh else rows
+            if not len(rows):
+                return
         rows = _check_idx(rows, self.size)
         for start in range(0, len(rows), 65536):  # chunks bound the policy's memory on huge buffers
             chunk = rows[start:start + 65536]
             obs = [self.record[chunk, sl] for sl in self._agent_slices["obs"]]
             self.update_drift(chunk, psi_fn(obs) if joint else [psi_fn(i, o) for i, o in enumerate(obs)])
+
+    def _round_robin_rows(self):
+        """The next refresh_rows * refresh_every rows of the sweep (all of them for "all")."""
+        m = self.size if self.refresh_rows == "all" else self.refresh_rows * self.refresh_every
+        if m >= self.size:
+            return np.arange(self.size)
+        rows = (self._refresh_cursor + np.arange(m)) % self.size
+        if m:
+            self._refresh_cursor = int(rows[-1] + 1) % self.size
+        return rows
+
+    def _aged_rows(self):
+        """The rows whose age (rows added since) passed 1, 2, 4, 8, ... since the last call, about
+        log2(size) rows per row added: a row's drift is then measured at no less than half its age,
+        so a new row's placeholder drift 0 lasts one update, and a narrow window is no recency filter."""
+        added, self._aged_at = self.n_added - self._aged_at, self.n_added
+        powers = 2 ** np.arange(int(math.log2(self.size)) + 1)
+        ages = (powers[:, None] + np.arange(min(added, self.size))[None, :]).ravel()  # ages in [p, p + added)
+        ages = ages[ages <= self.size]
+        return (self.ptr - ages) % self.capacity
 
     # --- the controller -------------------------------------------------------------------------
 
@@ -944,15 +1002,32 @@ class ReplayBuffer:
         self._last["median_drift"] = median
         if not self.windowed:
             return self.zeta
-        # Algorithm 1 moves zeta by one factor of kappa: one rung of the ladder.
-        moved = adapt_radius(self.zeta, median, self.zeta_target, self.kappa)
-        self.rung += (moved > self.zeta) - (moved < self.zeta)
+        if self.controller == "quantile":  # the lowest rung whose window holds window_frac of the rows
+            self.rung = self.index.rung_holding(math.ceil(self.window_frac * self.size), -self.ladder.R, self.size)
+        else:  # Algorithm 1 moves zeta by one factor of kappa: one rung of the ladder
+            moved = (adapt_radius(self.zeta, median, self.zeta_target, self.kappa) if self.controller == "paper"
+                     else consistency_radius(self.zeta, self._window_median(), self.zeta_target, self.kappa))
+            self.rung += self.ladder_steps * ((moved > self.zeta) - (moved < self.zeta))
         if self.clamp_zeta:
             low, high = self.index.held(self.size, self.measured)
+            # below the rung whose window holds min_window rows, moving zeta would not change the
+            # window the sampler uses (min_window widens it back), so the clamp stops there too
+            m = min(self._batch_size if self.min_window is None else self.min_window, self.size)
+            if m:
+                low = min(max(low, self.index.rung_holding(m, -self.ladder.R, self.size)), high)
             clamped = min(max(self.rung, low), high)
             self._last["clamped"] = clamped != self.rung
             self.rung = clamped
         return self.zeta
+
+    def _window_median(self):
+        """The median cached drift inside the window at zeta_t, over the controller's systematic
+        subset of rows (0 for an empty window: it widens)."""
+        n = self.size
+        stride = max(1, n // self.median_rows)
+        sub = self.drift[int(self.rng.integers(stride)) if stride > 1 else 0:n:stride]
+        inside = sub[consistency_window(sub, self.zeta)]
+        return float(np.median(inside)) if len(inside) else 0.0
 
     # --- sampling -------------------------------------------------------------------------------
 
@@ -962,6 +1037,7 @@ class ReplayBuffer:
         if batch_size > self.size:
             raise ValueError(f"cannot sample batch_size={batch_size} rows: the buffer holds {self.size}")
         self.n_updates += 1
+        self._batch_size = batch_size
         weights = np.ones(batch_size, np.float32)
         if not self.prioritized and not self.windowed:
             idx = self.rng.integers(0, self.size, batch_size)
@@ -1010,7 +1086,8 @@ class ReplayBuffer:
                        widened=self._last["rung_eff"] != self.rung)
         return out
 
-    _SCALARS = ("size", "ptr", "n_added", "n_updates", "max_priority", "rung", "_refresh_cursor", "_refresh_calls")
+    _SCALARS = ("size", "ptr", "n_added", "n_updates", "max_priority", "rung", "_refresh_cursor", "_refresh_calls",
+                "_aged_at", "_batch_size")
 
     def save(self, path):
         """Write the whole state to one .npz, atomically: a crash mid-write leaves the old file."""

@@ -19,7 +19,7 @@ import sys
 import numpy as np
 from scipy import stats
 
-from pcper import STRATEGIES
+from pcper import CONSISTENCY_TARGET, STRATEGIES
 
 # Table I of the paper (MASAC base; mean ± std over seeds), at the paper's budgets
 PAPER = {
@@ -54,10 +54,42 @@ def load_runs(runs_dir):
             config = json.load(f)
         with open(os.path.join(root, "progress.csv"), newline="") as f:
             rows = list(csv.DictReader(f))
-        runs.append(dict(dir=root, env=config["env"], replay=config["replay"], seed=config["seed"],
-                         steps=config["steps"], reached=int(rows[-1]["step"]) if rows else 0,
-                         zeta_target=config.get("zeta_target"), rows=rows))
+        runs.append(dict(dir=root, env=config["env"], replay=label(config), strategy=config["replay"],
+                         seed=config["seed"], steps=config["steps"], reached=int(rows[-1]["step"]) if rows else 0,
+                         learning_starts=config.get("learning_starts", 0), zeta_target=config.get("zeta_target"),
+                         rows=rows))
     return runs
+
+
+def label(config):
+    """A run's configuration as the table names it: the strategy, and for pc and pcper the
+    controller and refresh when they are not Algorithm 1's defaults."""
+    name, controller = config["replay"], config.get("controller", "paper")
+    default_target = CONSISTENCY_TARGET if controller == "consistency" else 0.04
+    if STRATEGIES[name]["windowed"] and controller != "quantile" and config.get("zeta_target", default_target) != default_target:
+        name += f" zeta_target={config['zeta_target']:g}"
+    if controller == "quantile":
+        name += f" quantile f={config['window_frac']:g}"
+    elif controller != "paper":
+        name += f" {controller}"
+    if STRATEGIES[config["replay"]]["windowed"] and not config.get("age_refresh", True):
+        name += " round-robin refresh"
+    return name
+
+
+def colour(name, names):
+    """A configuration's colour: a strategy keeps its own in every figure; others follow them."""
+    extras = sorted(n for n in names if n not in STRATEGIES)
+    return f"C{list(STRATEGIES).index(name) if name in STRATEGIES else (len(STRATEGIES) + extras.index(name)) % 10}"
+
+
+def window_means(run):
+    """The mean window fraction and window_violation over a run's learning rows (nan if not logged)."""
+    rows = [r for r in run["rows"] if int(r["step"]) > run["learning_starts"] and r.get("window_violation")]
+    if not rows:
+        return float("nan"), float("nan")
+    return (float(np.mean([float(r["window_frac"]) for r in rows])),
+            float(np.mean([float(r["window_violation"]) for r in rows])))
 
 
 def evaluations(run, aggregation):
@@ -100,7 +132,7 @@ def cells(runs, fraction=FINAL_FRACTION):
             continue
         aggregation = AGGREGATION[run["env"]]
         cell[run["seed"]] = dict(final=final_return(run, aggregation, fraction),
-                                 curve=curve_mean(run, aggregation), dir=run["dir"])
+                                 curve=curve_mean(run, aggregation), window=window_means(run), dir=run["dir"])
     return dict(sorted(table.items())), unfinished, duplicates
 
 
@@ -244,6 +276,9 @@ def cell_text(cell, env, s):
         text += f"<br>IQM {iqm(v):.2f} [{low:.2f}, {high:.2f}]"
     curve = np.array([x["curve"] for x in cell.values()])
     text += f"<br>curve {curve.mean():.2f}" + (f" ± {curve.std(ddof=1):.2f}" if len(curve) > 1 else "")
+    window = np.array([x["window"] for x in cell.values()])
+    if not np.isnan(window).all():
+        text += f"<br>window {np.nanmean(window[:, 0]):.2f}, violation {np.nanmean(window[:, 1]):.3f}"
     if s in PAPER.get(env, {}):
         text += f"<br>paper: {PAPER[env][s]}"
     return text
@@ -253,13 +288,15 @@ def table_markdown(runs, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
     """Table I's layout from measured runs, then pcper against each baseline, the paper's headline
     figure, and what was set aside."""
     table, unfinished, duplicates = cells(runs, fraction)
-    strategies = [s for s in STRATEGIES if any(s in t for t in table.values())]
+    present = {name for t in table.values() for name in t}
+    strategies = [s for s in STRATEGIES if s in present] + sorted(present - set(STRATEGIES))
     lines = [f"Final return: per run, the mean of its evaluations (deterministic policy) in the last "
              f"{100 * fraction:g} % of its steps, at least one; per cell, mean ± std over seeds (n seeds), "
              f"then the interquartile mean (IQM) with a 95 % bootstrap interval over seeds. 'curve' is "
              "the mean of every evaluation of a run (the area under its curve), mean ± std over seeds. "
              "Aggregation over agents: the mean for spread and the MaMuJoCo tasks, the sum for multiwalker "
-             "(see the README's Departures). 'paper' is Table I at the paper's budget (300k or 400k steps).", "",
+             "(see the README's Departures). 'paper' is Table I at the paper's budget (300k or 400k steps). "
+             "'window': for pc and pcper, the mean window fraction and window_violation over learning rows.", "",
              "| task | steps | agents | " + " | ".join(strategies) + " | random play |",
              "|---|---|---|" + "---|" * (len(strategies) + 1)]
     for (env, budget), by_replay in table.items():
@@ -332,7 +369,7 @@ def plot_curves(runs, env, strategies, path, title, random=None):
         k = min(len(c[0]) for c in curves)  # the evaluations every seed reached
         steps, returns = curves[0][0][:k], np.array([c[1][:k] for c in curves])
         mean, std = returns.mean(0), returns.std(0)
-        color = f"C{list(STRATEGIES).index(s)}"  # a strategy keeps its colour in Fig. 2 and Fig. 3
+        color = colour(s, {r["replay"] for r in runs})  # a strategy keeps its colour in Fig. 2 and Fig. 3
         ax.plot(steps, mean, marker="o", markersize=3, label=f"{s} (n={len(curves)})", color=color)
         ax.fill_between(steps, mean - std, mean + std, alpha=0.2, color=color)
         if paper_value(env, s) is not None:
@@ -362,12 +399,13 @@ def plot_diagnostics(runs, env, path):
     panels = [("zeta", "ζ (solid) and ζ_eff (dashed)", True), ("window_frac", "window fraction", False),
               ("median_drift", "median cached drift", True), ("replay_age", "replay age (steps)", False)]
     fig, axes = plt.subplots(2, 2, figsize=(10, 6.5), sharex=True)
-    windowed = [r for r in runs if r["env"] == env and r["replay"] in ("pcper", "pc")]
+    windowed = [r for r in runs if r["env"] == env and r["strategy"] in ("pcper", "pc")]
+    names = sorted({r["replay"] for r in windowed}, key=lambda n: (n not in STRATEGIES, n))
     for ax, (column, label, log) in zip(axes.flat, panels):
         for run in windowed:
             rows = [r for r in run["rows"] if r.get(column)]
             steps = [int(r["step"]) for r in rows]
-            color = f"C{list(STRATEGIES).index(run['replay'])}"
+            color = colour(run["replay"], names)
             ax.plot(steps, [float(r[column]) for r in rows], color=color, alpha=0.7, linewidth=1)
             if column == "zeta":
                 ax.plot(steps, [float(r["zeta_eff"]) for r in rows], ls="--", color=color, alpha=0.7, linewidth=1)
@@ -384,10 +422,9 @@ def plot_diagnostics(runs, env, path):
         ax.grid(alpha=0.3)
     for ax in axes[1]:
         ax.set_xlabel("environment steps")
-    for s in ("pcper", "pc"):
+    for s in names:
         seeds = len({r["seed"] for r in windowed if r["replay"] == s})
-        if seeds:
-            axes[0, 0].plot([], [], color=f"C{list(STRATEGIES).index(s)}", label=f"{s} ({seeds} seed{'s' * (seeds != 1)})")
+        axes[0, 0].plot([], [], color=colour(s, names), label=f"{s} ({seeds} seed{'s' * (seeds != 1)})")
     axes[0, 0].legend(fontsize=8)
     fig.suptitle(f"The consistency window's controller on {env}, one line per seed")
     fig.tight_layout()
@@ -411,12 +448,13 @@ def write_report(runs_dir, out, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
         present = {r["replay"] for r in group}
         n = max(len({r["seed"] for r in group if r["replay"] == s}) for s in present)
         random = random_reference(env, random_dir)
-        plot_curves(group, env, list(STRATEGIES), os.path.join(out, f"curves{suffix}.png"),
+        names = [s for s in STRATEGIES if s in present] + sorted(present - set(STRATEGIES))
+        plot_curves(group, env, names, os.path.join(out, f"curves{suffix}.png"),
                     f"{env}: evaluation return, {budget} steps, up to {n} seed{'s' * (n != 1)} (Fig. 2)", random)
         if "pcper" in present and len(present & set(ABLATIONS)) >= 2:
             plot_curves(group, env, ["pcper", *ABLATIONS], os.path.join(out, f"ablation{suffix}.png"),
                         f"{env}: ablation, {budget} steps, up to {n} seed{'s' * (n != 1)} (Fig. 3)", random)
-        if present & {"pcper", "pc"}:
+        if {r["strategy"] for r in group} & {"pcper", "pc"}:
             plot_diagnostics(group, env, os.path.join(out, f"diagnostics{suffix}.png"))
     return out
 

@@ -32,7 +32,7 @@ import torch
 import report
 from envs import OPTION_RANGES, TASKS, make_env
 from masac import MASAC
-from pcper import INDEXES, STRATEGIES, ReplayBuffer
+from pcper import CONSISTENCY_TARGET, CONTROLLERS, INDEXES, STRATEGIES, ReplayBuffer
 
 # what --resume may be given: how far and how the run goes on, never what it is (config.json holds that)
 RESUME_FLAGS = ("--steps", "--stop-at", "--checkpoint-minutes", "--no-progress")
@@ -147,7 +147,17 @@ def build_parser():
     a("--hidden", type=positive(int), default=256, help="units in each of the two hidden layers")
     a("--alpha", dest="alpha0", type=positive(float), default=1.0, help="initial entropy coefficient")
     a("--no-autotune", dest="autotune", action="store_false", help="keep alpha fixed")
-    a("--zeta-target", type=positive(float), default=0.04, help="PC-PER target drift")
+    a("--zeta-target", type=positive(float), default=None,
+      help=f"PC-PER target drift (default: the paper's 0.04; {CONSISTENCY_TARGET} with --controller consistency)")
+    a("--controller", choices=list(CONTROLLERS), default="paper",
+      help="how zeta moves: paper (Algorithm 1), quantile (the window is the --window-frac of the rows with "
+           "the lowest drift) or consistency (the median drift inside the window is held near --zeta-target)")
+    a("--window-frac", type=positive(float), default=0.25, help="quantile controller: the window's share of the rows")
+    a("--ladder-steps", type=positive(int), default=None,
+      help="rungs of the radius ladder per factor kappa (default: 4 for --controller quantile, whose "
+           "window then comes within about a tenth of --window-frac; else 1)")
+    a("--no-age-refresh", dest="age_refresh", action="store_false",
+      help="pc, pcper: do not re-measure rows at ages 1, 2, 4, ... (only the round-robin sweep)")
     a("--kappa", type=float, default=3.0, help="PC-PER radius factor (> 1)")
     a("--per-alpha", type=float, default=0.6, help="priority exponent alpha (>= 0)")
     a("--per-eps", type=positive(float), default=1e-6, help="priority offset eps")
@@ -187,6 +197,12 @@ def check_args(parser, args):
     before a run folder is made, so a start that fails leaves nothing behind."""
     if not 0 <= args.refer_beta0 <= 1:
         parser.error(f"--refer-beta0 must be in [0, 1]; got {args.refer_beta0}")
+    if not args.window_frac <= 1:
+        parser.error(f"--window-frac must be in (0, 1]; got {args.window_frac}")
+    if args.ladder_steps is None:
+        args.ladder_steps = 4 if args.controller == "quantile" else 1
+    if args.zeta_target is None:
+        args.zeta_target = CONSISTENCY_TARGET if args.controller == "consistency" else 0.04
     if not args.kappa > 1:
         parser.error(f"--kappa must be > 1; got {args.kappa}")
     if not args.per_alpha >= 0:
@@ -315,7 +331,9 @@ class Run:
                                    beta_steps=max(1, args.steps - args.learning_starts), min_window=args.min_window,
                                    clamp_zeta=args.clamp_zeta, refresh_rows=args.refresh_rows,
                                    refresh_every=args.refresh_every,
-                                   median_rows=args.median_rows, index=args.index, seed=args.seed)
+                                   median_rows=args.median_rows, index=args.index, controller=args.controller,
+                                   window_frac=args.window_frac, age_refresh=args.age_refresh,
+                                   ladder_steps=args.ladder_steps, seed=args.seed)
         self.step, self.episode, self.episode_actions = 0, 0, []
         self.episode_return = np.zeros(e.n_agents)
         self.finished = []  # per-agent returns of episodes finished since the last row
@@ -596,7 +614,15 @@ def train_run(parser, args, argv):
     except (TypeError, ValueError, AssertionError) as e:
         parser.error(str(e) if str(e).startswith("--") else f"cannot start the run with these settings: {first_line(e)}")
     if not args.resume:
-        os.makedirs(run_dir, exist_ok=False)
+        base, k = run_dir, 1
+        while True:  # another run of the same strategy and seed may have started this second
+            try:
+                os.makedirs(run_dir)
+                break
+            except FileExistsError:
+                k += 1
+                run_dir = f"{base}-{k}"
+        run.dir = run_dir
         write_json(os.path.join(run_dir, "config.json"), single_run_config(args))
     elif os.path.isfile(os.path.join(run_dir, "checkpoint.pt")):
         try:

@@ -109,6 +109,56 @@ def test_controller_boundaries_leave_zeta_unchanged():
     assert adapt_radius(0.1, 0.5 * 0.04, 0.04, 3) == 0.1
 
 
+@given(st.floats(1e-6, 10), st.floats(1e-4, 1), st.floats(1.01, 10), st.floats(0, 100))
+def test_consistency_controller_three_cases(zeta, target, kappa, window_median):
+    new = pcper.consistency_radius(zeta, window_median, target, kappa)
+    if window_median > 1.5 * target:
+        assert new == zeta / kappa  # the replayed data drifted too far: narrow the window
+    elif window_median < 0.5 * target:
+        assert new == zeta * kappa
+    else:
+        assert new == zeta
+
+
+@given(hnp.arrays(np.float64, st.integers(1, 60), elements=st.floats(0, 50)), st.floats(0.01, 1))
+def test_quantile_radius_is_the_smallest_rung_holding_the_fraction(drift, frac):
+    zetas = Ladder(0.04, 3.0).zetas
+    zeta = pcper.quantile_radius(drift, frac, zetas)
+    need = math.ceil(frac * len(drift))
+    assert (drift <= zeta).sum() >= need
+    below = zetas[zetas < zeta]
+    assert not len(below) or (drift <= below[-1]).sum() < need
+
+
+def test_quantile_controller_window_holds_the_fraction_to_within_one_rung():
+    rng = np.random.default_rng(21)
+    drift = 10 ** rng.uniform(-4, 1.5, 3000)
+    for frac in (0.05, 0.25, 0.5):
+        buf = buffer_with(drift, np.ones(3000), controller="quantile", window_frac=frac, min_window=0)
+        buf.update_radius()
+        held = consistency_window(buf.drift[:3000], buf.zeta).sum()
+        assert held >= frac * 3000 > consistency_window(buf.drift[:3000], buf.zeta / 3).sum()
+        assert buf.zeta == pytest.approx(pcper.quantile_radius(buf.drift[:3000], frac, buf.ladder.zetas))
+
+
+@pytest.mark.parametrize("start", [-12, 0, 12])
+def test_consistency_controller_settles_within_a_rung_of_its_fixed_point(start):
+    rng = np.random.default_rng(22)
+    drift = np.exp(rng.normal(0, 2, 4000))  # drift over several decades
+    buf = buffer_with(drift, np.ones(4000), controller="consistency", zeta_target=0.5, median_rows=10_000,
+                      clamp_zeta=False)
+    buf.rung = start
+    rungs = []
+    for _ in range(80):
+        buf.update_radius()
+        rungs.append(buf.rung)
+    stored = buf.drift[:4000]
+    inside_median = {k: np.median(stored[stored <= buf.ladder.zeta(k)]) for k in range(-17, 18)
+                     if (stored <= buf.ladder.zeta(k)).any()}
+    fixed = [k for k, m in inside_median.items() if 0.25 <= m <= 0.75]
+    assert fixed and all(min(fixed) - 1 <= k <= max(fixed) + 1 for k in rungs[-30:])
+
+
 @given(hnp.arrays(np.float32, 50, elements=st.floats(0, 5, width=32)), st.floats(0, 5))
 def test_window_is_exact_threshold(drift, zeta):
     window = consistency_window(drift, zeta)
@@ -369,7 +419,7 @@ def test_strict_window_judges_by_the_widened_radius():
 
 
 def test_refresh_drift_round_robin_and_all():
-    buf = buffer_with(np.zeros(10), np.ones(10), refresh_rows=4, refresh_every=1)
+    buf = buffer_with(np.zeros(10), np.ones(10), refresh_rows=4, refresh_every=1, age_refresh=False)
     psi_fn = lambda agent, obs: dict(mu=np.full((len(obs), 1), 0.25, np.float32))
     buf.refresh_drift(psi_fn)
     assert (buf.drift[:4] == 0.25).all() and (buf.drift[4:] == 0).all()
@@ -382,7 +432,7 @@ def test_refresh_drift_round_robin_and_all():
 
 
 def test_refresh_every_k_calls_refreshes_k_chunks_at_once_and_survives_save(tmp_path):
-    buf = buffer_with(np.zeros(10), np.ones(10), refresh_rows=2, refresh_every=3)
+    buf = buffer_with(np.zeros(10), np.ones(10), refresh_rows=2, refresh_every=3, age_refresh=False)
     psi_fn = lambda value: lambda agent, obs: dict(mu=np.full((len(obs), 1), value, np.float32))
     buf.refresh_drift(psi_fn(0.25))
     buf.refresh_drift(psi_fn(0.25))
@@ -399,7 +449,8 @@ def test_refresh_every_k_calls_refreshes_k_chunks_at_once_and_survives_save(tmp_
 
 
 def test_refresh_drift_joint_call_equals_per_agent_calls():
-    bufs = [ReplayBuffer([3, 2], [2, 1], 5, 50, strategy="pcper", refresh_rows=7, refresh_every=1, seed=0)
+    bufs = [ReplayBuffer([3, 2], [2, 1], 5, 50, strategy="pcper", refresh_rows=7, refresh_every=1,
+                         age_refresh=False, seed=0)
             for _ in range(2)]
     for buf in bufs:
         buf.add(**transitions(30, (3, 2), (2, 1), 5))
@@ -414,6 +465,22 @@ def test_refresh_drift_joint_call_equals_per_agent_calls():
     assert calls == [2, 2, 2]  # one call per refresh, with both agents' observations
     np.testing.assert_array_equal(bufs[0].drift, bufs[1].drift)
     assert (bufs[0].drift[:21] > 0).all() and (bufs[0].drift[21:30] == 0).all()
+
+
+def test_age_refresh_measures_rows_as_their_age_passes_each_power_of_two():
+    buf = ReplayBuffer([3], [1], 2, 100, kind="deterministic", strategy="pcper", refresh_rows=0,
+                       refresh_every=1, seed=0)
+    policy = lambda agent, obs: dict(mu=np.zeros((len(obs), 1)))
+    for step in range(80):  # one row added per update, as in training
+        buf.add(**transitions(1, (3,), (1,), 2, kind="deterministic", rng=np.random.default_rng(step)))
+        before = buf.drift_at[:buf.size].copy()
+        buf.n_updates += 1
+        buf.refresh_drift(policy)
+        measured = np.flatnonzero(buf.drift_at[:buf.size] != before)
+        ages = buf.n_added - buf.added_at[measured]  # 1 for the row just added
+        expected = {a for a in (1, 2, 4, 8, 16, 32, 64) if a <= buf.size}
+        assert set(ages.tolist()) == expected
+    assert buf.measured.unmeasured == 0  # every row measured at age 1: no placeholder lasts an update
 
 
 def test_toy_policy_drift_window_holds_closest_rows():
@@ -832,6 +899,16 @@ def test_lower_clamp_looks_past_placeholder_drift():
     assert buf.measured.unmeasured == 50
 
 
+def test_lower_clamp_stops_where_the_window_still_holds_min_window_rows():
+    # the newest rows measured just after they entered: tiny drift; the median far below the target
+    drift = np.concatenate([10 ** np.linspace(-12, -9, 20), np.linspace(0.5, 1.0, 180)])
+    buf = buffer_with(drift, np.ones(200), zeta_target=40.0, min_window=50)
+    for _ in range(60):
+        buf.update_radius()
+    held = consistency_window(buf.drift[:200], buf.zeta).sum()
+    assert held >= 50 > consistency_window(buf.drift[:200], buf.zeta / 3).sum() and buf.zeta > 1e-6
+
+
 def test_drift_beyond_the_ladder_is_cached_at_its_top():
     buf = buffer_with(np.array([0.01, 1e12, 1e12, 1e12]), np.ones(4), zeta_target=0.04)
     assert (buf.drift[1:] == buf.ladder.top).all() and buf.ladder.top <= buf.ladder.zetas[-1]
@@ -839,6 +916,14 @@ def test_drift_beyond_the_ladder_is_cached_at_its_top():
         buf.update_radius()
     buf.sample(4)
     assert buf.rung == buf.ladder.R and buf.stats()["window_size"] == 4
+
+
+def test_a_finer_ladder_keeps_the_controllers_factor():
+    fine = Ladder(0.04, 3.0, steps=4)
+    np.testing.assert_allclose(fine.zetas[4::4] / fine.zetas[:-4:4], 3.0)
+    assert fine.zeta(4) == pytest.approx(0.12) and fine.rung_at_least(0.12) == 4
+    buf = buffer_with(np.full(101, 0.1), np.ones(101), zeta_target=0.04, ladder_steps=4)
+    assert buf.update_radius() == pytest.approx(0.12)  # one factor kappa, as Algorithm 1 says
 
 
 def test_ladder_span_is_as_documented():

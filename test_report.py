@@ -194,6 +194,14 @@ def test_headline_is_the_papers_average_over_tasks(tmp_path):
     assert "over 2 task(s): +15.0 %" in text and "the paper reports +14.6 %" in text
 
 
+def test_configurations_are_labelled_apart():
+    assert report.label(dict(replay="pcper")) == "pcper"
+    assert report.label(dict(replay="pcper", controller="quantile", window_frac=0.2)) == "pcper quantile f=0.2"
+    assert report.label(dict(replay="pc", controller="consistency", age_refresh=False)) == \
+        "pc consistency round-robin refresh"
+    assert report.label(dict(replay="uniform", age_refresh=False)) == "uniform"  # it reads no drift
+
+
 def test_improvement_metric_by_hand():
     assert report.improvement(-8.4, -10.1) == pytest.approx(1.7 / 10.1)
     assert report.improvement(4900, 4200) == pytest.approx(700 / 4200)

@@ -49,6 +49,24 @@ def test_smoke_every_task_and_strategy(tmp_path, env, replay):
     assert os.path.exists(os.path.join(run_dir, "checkpoint.pt"))
 
 
+@pytest.mark.parametrize("controller", ["quantile", "consistency"])
+def test_controllers_train_end_to_end(tmp_path, controller):
+    run_dir = train(tmp_path, "--steps", "150", "--replay", "pcper", "--controller", controller)
+    last = rows(run_dir)[-1]
+    assert 0 < float(last["window_frac"]) <= 1 and 0 <= float(last["window_violation"]) <= 1
+    with open(os.path.join(run_dir, "config.json")) as f:
+        config = json.load(f)
+    assert config["controller"] == controller
+    assert config["zeta_target"] == (run.CONSISTENCY_TARGET if controller == "consistency" else 0.04)
+
+
+def test_two_runs_started_in_the_same_second_get_their_own_folders(tmp_path, monkeypatch):
+    monkeypatch.setattr(run.time, "strftime", lambda fmt: "20261215-120000")
+    a = train(tmp_path, "--steps", "50", "--learning-starts", "40")
+    b = train(tmp_path, "--steps", "50", "--learning-starts", "40")
+    assert a != b and b == a + "-2" and all(os.path.isfile(os.path.join(d, "progress.csv")) for d in (a, b))
+
+
 def test_flat_index_trains_end_to_end(tmp_path):
     run_dir = train(tmp_path, "--steps", "100", "--replay", "pcper", "--index", "flat")
     last = rows(run_dir)[-1]
@@ -60,10 +78,14 @@ def test_flat_index_trains_end_to_end(tmp_path):
 def test_spread_settings_and_paper_defaults():
     e = envs.make_env("spread")
     assert (e.n_agents, e.obs_dims, e.act_dims, e.state_dim) == (3, [18] * 3, [5] * 3, 54)
-    args = run.build_parser().parse_args([])
+    parser = run.build_parser()
+    args = parser.parse_args([])
     assert (args.env, args.replay, args.batch_size, args.buffer_size, args.learning_starts) == \
         ("spread", ["pcper"], 128, 5_000_000, 5000)
+    args.replay = args.replay[0]
+    run.check_args(parser, args)
     assert (args.lr, args.tau, args.zeta_target, args.kappa, args.hidden) == (1e-3, 0.005, 0.04, 3.0, 256)
+    assert (args.controller, args.age_refresh) == ("paper", True)
 
 
 def test_env_adapter_rescales_actions_and_separates_truncation():
@@ -292,6 +314,7 @@ def fails(capsys, argv):
     (["--min-window", "1000", "--buffer-size", "500"], "--min-window 1000 is larger than --buffer-size 500"),
     (["--steps", "100", "--learning-starts", "500"], "--steps 100 is not above --learning-starts 500"),
     (["--per-alpha", "8"], "underflow float32"),
+    (["--window-frac", "2"], "--window-frac must be in (0, 1]"),
 ])
 def test_bad_settings_leave_no_run_folder(tmp_path, capsys, flags, message):
     err = fails(capsys, ["--runs-dir", str(tmp_path / "runs"), "--no-progress", *flags])
