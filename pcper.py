@@ -994,8 +994,8 @@ class ReplayBuffer:
     # --- the controller -------------------------------------------------------------------------
 
     def update_radius(self):
-        """One controller step: median_drift of the cached drift, adapt_radius on the ladder, then
-        the clamp safeguard. Returns zeta_t."""
+        """One controller step (adapt_radius on median_drift of the cached drift, or the quantile or
+        consistency controller), then the clamp safeguard. Returns zeta_t."""
         if not self.size:
             return self.zeta
         median = median_drift(self.drift[:self.size], self.median_rows, self.rng)
@@ -1004,7 +1004,7 @@ class ReplayBuffer:
             return self.zeta
         if self.controller == "quantile":  # the lowest rung whose window holds window_frac of the rows
             self.rung = self.index.rung_holding(math.ceil(self.window_frac * self.size), -self.ladder.R, self.size)
-        else:  # Algorithm 1 moves zeta by one factor of kappa: one rung of the ladder
+        else:  # zeta moves by one factor of kappa: ladder_steps rungs
             moved = (adapt_radius(self.zeta, median, self.zeta_target, self.kappa) if self.controller == "paper"
                      else consistency_radius(self.zeta, self._window_median(), self.zeta_target, self.kappa))
             self.rung += self.ladder_steps * ((moved > self.zeta) - (moved < self.zeta))
