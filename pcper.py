@@ -36,10 +36,10 @@ Safeguards beyond Algorithm 1 (each can be switched off; the README's "Departure
     window. The paper's open-loop rule otherwise runs zeta off to 0 or infinity in a few dozen steps.
   * `min_window`: if fewer than `min_window` rows are inside the window, it is widened, rung by rung,
     until it holds at least that many of the lowest-drift rows. The radius used is `zeta_eff`.
-  * Drift is cached per row and refreshed for the sampled batch and a round-robin chunk of
-    `refresh_rows` rows per update on average, done every `refresh_every` updates
-    (`refresh_rows="all", refresh_every=1` recomputes the whole buffer each update: Algorithm 1
-    taken literally).
+  * Drift is cached per row and refreshed for the sampled batch and, every `refresh_every` updates,
+    one pass over refresh_rows * refresh_every rows: first the rows whose age passed a power of two
+    since the last pass (`age_refresh`), then a round-robin sweep (`refresh_rows="all",
+    refresh_every=1` recomputes the whole buffer each update: Algorithm 1 taken literally).
 """
 
 import inspect
@@ -727,8 +727,8 @@ class ReplayBuffer:
     subset the controller takes the median over. index: "ladder" (fast) or "flat" (Algorithm 1 as
     written, O(|B|) per sample); both sample from the same distribution. controller: "paper"
     (adapt_radius), "quantile" (quantile_radius with window_frac) or "consistency"
-    (consistency_radius). age_refresh: also re-measure each row at ages 1, 2, 4, ... (see
-    _aged_rows). ladder_steps: rungs per factor kappa (see Ladder). seed: int, None or
+    (consistency_radius). age_refresh: the pass re-measures each row at ages 1, 2, 4, ... first
+    (see _aged_rows), the sweep fills the rest. ladder_steps: rungs per factor kappa (see Ladder). seed: int, None or
     np.random.Generator.
 
     Per learner update: update_radius; sample; update (the batch's TD error and fresh snapshot);
@@ -960,9 +960,8 @@ class ReplayBuffer:
             self._refresh_calls += 1
             if not self.size or self._refresh_calls % self.refresh_every:
                 return
-            rows = np.concatenate([self._round_robin_rows(), self._aged_rows()]) if self.age_refresh \
-                else self._round_robin_rows()
-            rows = np.unique(rows) if self.age_refresh else rows
+            aged = self._aged_rows() if self.age_refresh else np.zeros(0, np.int64)
+            rows = np.concatenate([aged, self._round_robin_rows(len(aged))])
             if not len(rows):
                 return
         rows = _check_idx(rows, self.size)
@@ -971,9 +970,12 @@ class ReplayBuffer:
             obs = [self.record[chunk, sl] for sl in self._agent_slices["obs"]]
             self.update_drift(chunk, psi_fn(obs) if joint else [psi_fn(i, o) for i, o in enumerate(obs)])
 
-    def _round_robin_rows(self):
-        """The next refresh_rows * refresh_every rows of the sweep (all of them for "all")."""
-        m = self.size if self.refresh_rows == "all" else self.refresh_rows * self.refresh_every
+    def _round_robin_rows(self, taken=0):
+        """The next rows of the sweep: refresh_rows * refresh_every of them less the `taken` rows the
+        pass holds already (all of them for "all")."""
+        if self.refresh_rows == "all":
+            return np.arange(self.size)
+        m = max(0, self.refresh_rows * self.refresh_every - taken)
         if m >= self.size:
             return np.arange(self.size)
         rows = (self._refresh_cursor + np.arange(m)) % self.size
@@ -982,14 +984,14 @@ class ReplayBuffer:
         return rows
 
     def _aged_rows(self):
-        """The rows whose age (rows added since) passed 1, 2, 4, 8, ... since the last call, about
-        log2(size) rows per row added: a row's drift is then measured at no less than half its age,
-        so a new row's placeholder drift 0 lasts one update, and a narrow window is no recency filter."""
-        added, self._aged_at = self.n_added - self._aged_at, self.n_added
+        """The distinct rows whose age (rows added since) passed 1, 2, 4, 8, ... since the last call,
+        about log2(size) rows per row added: a row's drift is then measured at no less than half its
+        age, so a new row's placeholder drift 0 lasts one pass, and a narrow window is no recency
+        filter. After a long gap (the warm-up), only the last refresh_every rows' worth of crossings."""
+        added, self._aged_at = min(self.n_added - self._aged_at, self.refresh_every), self.n_added
         powers = 2 ** np.arange(int(math.log2(self.size)) + 1)
-        ages = (powers[:, None] + np.arange(min(added, self.size))[None, :]).ravel()  # ages in [p, p + added)
-        ages = ages[ages <= self.size]
-        return (self.ptr - ages) % self.capacity
+        ages = np.unique((powers[:, None] + np.arange(added)[None, :]).ravel())  # ages in [p, p + added)
+        return (self.ptr - ages[ages <= self.size]) % self.capacity
 
     # --- the controller -------------------------------------------------------------------------
 

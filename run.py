@@ -454,7 +454,7 @@ class Run:
         buf, learner = self.buffer, self.learner
         buf.update_radius()
         batch = buf.sample(self.args.batch_size)
-        cached = buf.drift[batch.idx]  # the drift the window chose these rows by
+        cached = buf.drift[batch.idx] if buf.windowed else None  # the drift the window chose these rows by
         mask = None
         if self.args.strict_window:
             _, psi_now = learner.act(batch.obs, deterministic=True)  # every agent in one stacked pass
@@ -465,8 +465,8 @@ class Run:
         fresh = buf.update(batch.idx, td_error=out["td_error"], psi_new=None if mask is not None else out["psi_new"])
         if mask is not None:  # consistent() has just refreshed the batch's drift
             fresh = buf.drift[batch.idx]
-        self.fidelity.append([*window_fidelity(cached, fresh, buf.zeta_eff),
-                              *(float(p["log_std"].mean()) for p in out["psi_new"])])
+        fidelity = window_fidelity(cached, fresh, buf.zeta_eff) if buf.windowed else (float("nan"),) * 2
+        self.fidelity.append([*fidelity, *(float(p["log_std"].mean()) for p in out["psi_new"])])
         if refer:
             buf.set_far(batch.idx, out["far"])
         if buf.windowed:  # only pc and pcper read the cached drift of rows they did not just replay
