@@ -14,7 +14,8 @@ Four parts:
   by buffer size and agent count; the drift refresh's cost and the staleness it leaves; and run.py's
   training loop in steps per second per strategy; and the flat index's pcper iteration against
   the ladder's, by buffer size (also alone: --only flat; the replay side's share at 1e6 rows and 3
-  agents alone: --only share);
+  agents alone: --only share); and the window's violation rate under each drift refresh, read from
+  the runs in results/window_checks (also alone: --only fidelity, which rewrites only that section);
 - checkpoint: the size of run.py's checkpoint files and the time to write and read them, by rows
   stored in a buffer of the paper's capacity."""
 
@@ -26,6 +27,7 @@ import time
 import numpy as np
 import torch
 
+import report
 import run
 from masac import MASAC
 from oracles import PerAgentMASAC, random_rows
@@ -459,9 +461,55 @@ def bench_cost(quick, out):
         with open(os.path.join(out, "cost.md"), "w") as f:
             f.write("# What PC-PER costs (`python bench.py`)\n\nOne run on this project's 2-core machine; "
                     "compare figures only within it.\n\n")
-            f.write("\n".join(overhead + [""] + refresh + [""] + end_to_end + [""] + flat) + "\n")
+            f.write("\n".join(overhead + [""] + refresh + [""] + end_to_end + [""] + flat + [""] + bench_fidelity())
+                    + "\n")
         plot_overhead(curves, os.path.join(out, "cost.png"))
         print(f"wrote {out}/cost.md and {out}/cost.png")
+
+
+# --- the window's fidelity, from measured runs --------------------------------------------------
+
+FIDELITY_RUNS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "window_checks", "runs")
+
+
+def bench_fidelity(runs_dir=FIDELITY_RUNS):
+    """The consistency window's Definition-1 violation rate under each drift refresh, read from the
+    quantile-controller training runs under runs_dir (nothing is timed). Returns markdown lines."""
+    runs = sorted((r for r in report.load_runs(runs_dir) if "quantile" in r["replay"]),
+                  key=lambda r: r["replay"])
+    lines = ["## Window fidelity: the drift refresh",
+             "",
+             "From the training runs in `results/window_checks/runs/` (their commands are in "
+             "`results/README.md`), learning rows only: `window_violation` is the fraction of replayed rows "
+             "whose drift against the policy at replay time exceeds the ζ_eff they were sampled under; "
+             "`drift_lag` is the median of cached over fresh drift on the batch (1: the cache is current).",
+             "",
+             "| run | refresh | steps | learning rows | window fraction (mean) | window_violation mean | max "
+             "| drift_lag (median of rows) |",
+             "|---|---|---:|---:|---:|---:|---:|---:|"]
+    for r in runs:
+        rows = [x for x in r["rows"] if int(x["step"]) > r["learning_starts"] and x.get("window_violation")]
+        if not rows:
+            continue
+        column = lambda name: np.array([float(x[name]) for x in rows])
+        refresh = "round-robin sweep only" if r["replay"].endswith("round-robin refresh") else "ages 1, 2, 4, ... + sweep"
+        lines.append(f"| {r['replay']}, seed {r['seed']} | {refresh} | {r['reached']} | {len(rows)} "
+                     f"| {column('window_frac').mean():.3f} | {column('window_violation').mean():.3f} "
+                     f"| {column('window_violation').max():.3f} | {np.median(column('drift_lag')):.3f} |")
+    if len(lines) == 6:
+        lines.append(f"| no quantile runs with fidelity columns under {runs_dir} | | | | | | | |")
+    return lines
+
+
+def write_section(path, lines):
+    """Replace the section of the markdown file at path that starts with lines[0] (up to the next
+    '## ' heading) by lines, or append it."""
+    text = open(path).read().split("\n") if os.path.isfile(path) else []
+    start = text.index(lines[0]) if lines[0] in text else len(text)
+    end = next((i for i in range(start + 1, len(text)) if text[i].startswith("## ")), len(text))
+    body = text[:start] + lines + ([""] + text[end:] if end < len(text) else [""])
+    with open(path, "w") as f:
+        f.write("\n".join(body))
 
 
 # --- checkpoints -----------------------------------------------------------------------------------
@@ -504,7 +552,8 @@ def main():
     parser.add_argument("--iters", type=int, default=3000, help="timed iterations per replay case")
     parser.add_argument("--out", default=None, help="where cost.md and cost.png go (default: results; "
                         "none with --quick)")
-    parser.add_argument("--only", choices=["replay", "masac", "cost", "share", "flat", "checkpoint"], default=None,
+    parser.add_argument("--only", choices=["replay", "masac", "cost", "share", "flat", "fidelity", "checkpoint"],
+                        default=None,
                         help="run one section")
     args = parser.parse_args()
     out = args.out or (None if args.quick else "results")
@@ -519,6 +568,12 @@ def main():
         bench_overhead([10_000] if args.quick else [1_000_000], [3], 32 if args.quick else 208, 64 if args.quick else 256)
     if args.only == "flat":  # also part of cost
         bench_flat([10_000] if args.quick else [10_000, 100_000, 1_000_000], 50 if args.quick else 2000)
+    if args.only == "fidelity":  # also part of cost; read from runs, nothing timed
+        lines = bench_fidelity()
+        print("\n".join(lines))
+        if out:
+            write_section(os.path.join(out, "cost.md"), lines)
+            print(f"updated that section of {out}/cost.md")
     if args.only in (None, "checkpoint"):
         bench_checkpoint(*(([100, 10_000], 100_000, 1) if args.quick else ([100, 100_000, 1_000_000], 5_000_000, 3)))
 
