@@ -6,8 +6,9 @@ handful of seeds.
 Reads every run folder (config.json and progress.csv) under RUNS_DIR, at any depth. The unit is the
 seed: a cell of the table is one task, one budget (the steps its runs reached) and one strategy,
 with each seed once; runs that did not reach their budget are set aside and listed. Writes
-table.md and, per task and budget, curves.png, ablation.png (when there is an ablation to show) and
-diagnostics.png; the file names get the task (and the budget) as a suffix when RUNS_DIR holds several.
+table.md and, per task and budget, curves.png, ablation.png (when there is an ablation to show),
+diagnostics.png and tradeoff.png (when some window bound: return, replay age and violation against
+the window fraction); the file names get the task (and the budget) as a suffix when RUNS_DIR holds several.
 """
 
 import argparse
@@ -36,6 +37,8 @@ PAPER_GAIN = 14.6  # the paper's average improvement over the strongest baseline
 AGGREGATION = {"spread": "mean", "multiwalker": "sum", "halfcheetah": "mean", "hopper": "mean", "pusher": "mean"}
 BASELINES = ("uniform", "is", "refer")  # what PC-PER is compared with in Table I
 ABLATIONS = ("pc", "per", "uniform")  # Fig. 3: PC-PER against its parts
+CONTROLS = ("uniform", "per")  # what every windowed configuration is compared with
+BINDING = 0.95  # tradeoff.png is drawn when some configuration's mean window fraction is below this
 FINAL_FRACTION = 0.1  # the final return: the evaluations in the last 10 % of a run's steps
 LEVEL = 0.95
 RESAMPLES = 4000
@@ -324,19 +327,13 @@ def table_markdown(runs, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
         groups.append((ours, present[best]))
         lines.append(f"- {env}, {budget} steps: pcper {ours.mean():.2f}; strongest baseline by mean final "
                      f"return: {best} ({present[best].mean():.2f})")
-        for b, c in compare(ours, present, rng).items():
-            if "low" not in c:
-                lines.append(f"  - vs {b}: {c['diff']:+.2f}, {c['words']}")
-                continue
-            lines.append(f"  - vs {b}: {c['diff']:+.2f}, {100 * c['level']:.1f} % intervals Welch "
-                         f"[{c['low']:+.2f}, {c['high']:+.2f}], BCa [{c['bca_low']:+.2f}, {c['bca_high']:+.2f}]; "
-                         f"Welch p = {c['p']:.3f} (Holm {c['p_holm']:.3f}), "
-                         f"P(pcper > {b}) = {c['poi']:.2f} [{c['poi_low']:.2f}, {c['poi_high']:.2f}]: {c['words']}")
+        lines += comparison_lines("pcper", ours, present, rng)
     if groups:
         gain, low, high = headline(groups, rng)
         interval = f" [{low:+.1f}, {high:+.1f}] (95 % bootstrap over seeds)" if low == low else " (no interval: one seed)"
         lines += ["", f"Average improvement over the strongest baseline, over {len(groups)} task(s): "
                   f"{gain:+.1f} %{interval}; the paper reports +{PAPER_GAIN} % at its budgets."]
+    lines += window_comparisons(table, rng)
     if unfinished:
         lines += ["", "Set aside: unfinished runs (steps reached of the budget): " + ", ".join(
             f"{os.path.basename(r['dir'])} ({r['reached']} of {r['steps']})" for r in unfinished)]
@@ -344,6 +341,47 @@ def table_markdown(runs, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
         lines += ["", "Duplicated seeds, reported once: " + ", ".join(
             f"{os.path.basename(also)} (the same seed as {os.path.basename(kept)})" for kept, also in duplicates)]
     return "\n".join(lines) + "\n"
+
+
+def comparison_lines(name, ours, baselines, rng):
+    """One markdown line per baseline: compare()'s difference, intervals, p-values and words."""
+    lines = []
+    for b, c in compare(ours, baselines, rng).items():
+        if "low" not in c:
+            lines.append(f"  - vs {b}: {c['diff']:+.2f}, {c['words']}")
+            continue
+        lines.append(f"  - vs {b}: {c['diff']:+.2f}, {100 * c['level']:.1f} % intervals Welch "
+                     f"[{c['low']:+.2f}, {c['high']:+.2f}], BCa [{c['bca_low']:+.2f}, {c['bca_high']:+.2f}]; "
+                     f"Welch p = {c['p']:.3f} (Holm {c['p_holm']:.3f}), "
+                     f"P({name} > {b}) = {c['poi']:.2f} [{c['poi_low']:.2f}, {c['poi_high']:.2f}]: {c['words']}")
+    return lines
+
+
+def windowed(name):
+    """Whether a configuration's label names a strategy with a consistency window (pc, pcper)."""
+    return STRATEGIES[name.split()[0]]["windowed"]
+
+
+def window_comparisons(table, rng):
+    """Every windowed configuration of a cell against uniform and per (per: the same TD priorities
+    without the window), Holm-corrected across the two controls of each configuration."""
+    lines = []
+    for (env, budget), by_replay in table.items():
+        controls = {b: finals(by_replay[b]) for b in CONTROLS if b in by_replay}
+        configurations = sorted((s for s in by_replay if windowed(s)), key=lambda s: (s not in STRATEGIES, s))
+        if not controls or not configurations:
+            continue
+        lines.append(f"- {env}, {budget} steps: " + ", ".join(
+            f"{b} {v.mean():.2f} (n={len(v)})" for b, v in controls.items()))
+        for name in configurations:
+            ours = finals(by_replay[name])
+            lines.append(f"  - {name}: {ours.mean():.2f} (n={len(ours)})")
+            lines += ["  " + line for line in comparison_lines(name, ours, controls, rng)]
+    if not lines:
+        return []
+    return ["", "Each configuration with a consistency window against uniform and per, with the same "
+            "statistics; Holm's correction is across the two controls of one configuration, not across "
+            "configurations.", ""] + lines
 
 
 # --- figures -----------------------------------------------------------------------------------
@@ -390,30 +428,44 @@ def plot_curves(runs, env, strategies, path, title, random=None):
     plt.close(fig)
 
 
+def seed_mean(runs, column):
+    """A column's mean over the runs (seeds) at the steps all of them logged it: (steps, values)."""
+    series = [{int(r["step"]): float(r[column]) for r in run["rows"] if r.get(column)} for run in runs]
+    steps = sorted(set.intersection(*(set(x) for x in series))) if series else []
+    return np.array(steps), np.array([np.mean([x[t] for x in series]) for t in steps])
+
+
 def plot_diagnostics(runs, env, path):
-    """The controller over training for pcper and pc: zeta and zeta_eff, window fraction, median
-    drift against the controller's thresholds (0.5, 1 and 1.5 zeta_target), replay age; one line per seed."""
+    """The window over training for pcper and pc, per configuration (mean over seeds, bold; each
+    seed faint): zeta and zeta_eff, window fraction, the buffer's drift percentiles against the
+    controller's thresholds (0.5, 1 and 1.5 zeta_target), window_violation, replay age."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     panels = [("zeta", "ζ (solid) and ζ_eff (dashed)", True), ("window_frac", "window fraction", False),
-              ("median_drift", "median cached drift", True), ("replay_age", "replay age (steps)", False)]
-    fig, axes = plt.subplots(2, 2, figsize=(10, 6.5), sharex=True)
-    windowed = [r for r in runs if r["env"] == env and r["strategy"] in ("pcper", "pc")]
-    names = sorted({r["replay"] for r in windowed}, key=lambda n: (n not in STRATEGIES, n))
+              ("drift_p50", "buffer drift p50 (solid), p10, p90", True),
+              ("window_violation", "window_violation", False), ("replay_age", "replay age (steps)", False)]
+    fig, axes = plt.subplots(2, 3, figsize=(14, 7), sharex=True)
+    windowed_runs = [r for r in runs if r["env"] == env and r["strategy"] in ("pcper", "pc")]
+    names = sorted({r["replay"] for r in windowed_runs}, key=lambda n: (n not in STRATEGIES, n))
     for ax, (column, label, log) in zip(axes.flat, panels):
-        for run in windowed:
-            rows = [r for r in run["rows"] if r.get(column)]
-            steps = [int(r["step"]) for r in rows]
-            color = colour(run["replay"], names)
-            ax.plot(steps, [float(r[column]) for r in rows], color=color, alpha=0.7, linewidth=1)
-            if column == "zeta":
-                ax.plot(steps, [float(r["zeta_eff"]) for r in rows], ls="--", color=color, alpha=0.7, linewidth=1)
-        if column == "median_drift":
-            for target in sorted({r["zeta_target"] for r in windowed if r["zeta_target"]}):
+        if column == "drift_p50" and not any(r.get("drift_p50") for run in windowed_runs for r in run["rows"]):
+            column, label = "median_drift", "median cached drift"  # runs logged before the percentiles
+        for name in names:
+            group, color = [r for r in windowed_runs if r["replay"] == name], colour(name, names)
+            extra = {"zeta": [("zeta_eff", "--")], "drift_p50": [("drift_p10", ":"), ("drift_p90", ":")]}.get(column, [])
+            for col, style in [(column, "-")] + extra:
+                for run in group:
+                    rows = [r for r in run["rows"] if r.get(col)]
+                    ax.plot([int(r["step"]) for r in rows], [float(r[col]) for r in rows], ls=style,
+                            color=color, alpha=0.15, linewidth=0.6)
+                steps, mean = seed_mean(group, col)
+                ax.plot(steps, mean, ls=style, color=color, linewidth=1.6)
+        if column in ("drift_p50", "median_drift"):
+            for target in sorted({r["zeta_target"] for r in windowed_runs if r["zeta_target"]}):
                 for factor, style in ((0.5, ":"), (1.0, "-"), (1.5, ":")):
                     ax.axhline(factor * target, color="black", linestyle=style, linewidth=0.8)
-            ax.text(0.01, 0.02, "lines: 0.5, 1 and 1.5 ζ_target", transform=ax.transAxes, fontsize=7)
+            ax.text(0.01, 0.02, "black: 0.5, 1 and 1.5 ζ_target", transform=ax.transAxes, fontsize=7)
         ax.set_ylabel(label + (" (log)" if log else ""))
         if log:
             ax.set_yscale("log")
@@ -422,11 +474,68 @@ def plot_diagnostics(runs, env, path):
         ax.grid(alpha=0.3)
     for ax in axes[1]:
         ax.set_xlabel("environment steps")
+    legend = axes.flat[-1]
     for s in names:
-        seeds = len({r["seed"] for r in windowed if r["replay"] == s})
-        axes[0, 0].plot([], [], color=colour(s, names), label=f"{s} ({seeds} seed{'s' * (seeds != 1)})")
-    axes[0, 0].legend(fontsize=8)
-    fig.suptitle(f"The consistency window's controller on {env}, one line per seed")
+        seeds = len({r["seed"] for r in windowed_runs if r["replay"] == s})
+        legend.plot([], [], color=colour(s, names), label=f"{s} ({seeds} seed{'s' * (seeds != 1)})")
+    legend.legend(fontsize=9, loc="center")
+    legend.axis("off")
+    fig.suptitle(f"The consistency window on {env}: mean over seeds (bold), each seed (faint)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def learning_mean(run, column):
+    """A column's mean over a run's learning rows (nan where it was not logged)."""
+    values = [float(r[column]) for r in run["rows"] if int(r["step"]) > run["learning_starts"] and r.get(column)]
+    return float(np.mean(values)) if values else float("nan")
+
+
+def tradeoff_points(runs, env):
+    """Per configuration: (name, mean window fraction, final-return IQM, its 95 % interval, replay age,
+    window_violation), means over seeds of the learning rows' means. Without a window (uniform,
+    per, is, refer) every row may be replayed: the fraction is 1 and the violation undefined."""
+    rng, points = np.random.default_rng(0), []
+    for name in sorted({r["replay"] for r in runs}, key=lambda n: (n not in STRATEGIES, n)):
+        group = [r for r in runs if r["replay"] == name]
+        finals_ = np.array([final_return(r, AGGREGATION[env]) for r in group])
+        windows = np.array([window_means(r) for r in group])
+        fraction = float(np.nanmean(windows[:, 0])) if windowed(name) else 1.0
+        violation = float(np.nanmean(windows[:, 1])) if windowed(name) else float("nan")
+        points.append((name, fraction, float(iqm(finals_)), iqm_interval(finals_, rng),
+                       float(np.mean([learning_mean(r, "replay_age") for r in group])), violation))
+    return points
+
+
+def plot_tradeoff(runs, env, path, title):
+    """What a narrower window buys and costs: final return (IQM with a 95 % bootstrap interval over
+    seeds) against the mean window fraction, one point per configuration; beside it, replay age and
+    window_violation against the same fraction."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    points = tradeoff_points(runs, env)
+    names = [p[0] for p in points]
+    fig, (left, right) = plt.subplots(1, 2, figsize=(13, 5))
+    violation_ax = right.twinx()
+    for name, fraction, value, (low, high), age, violation in points:
+        color = colour(name, names)
+        yerr = None if low != low else [[value - low], [high - value]]
+        left.errorbar([fraction], [value], yerr=yerr, fmt="o", color=color, capsize=4, label=name)
+        right.scatter([fraction], [age], marker="o", color=color)
+        if violation == violation:
+            violation_ax.scatter([fraction], [violation], marker="s", facecolors="none", edgecolors=color)
+    left.set_xlabel("mean window fraction over learning rows (1: every row)")
+    left.set_ylabel(f"final return, IQM over seeds ({AGGREGATION[env]} over agents)")
+    left.legend(fontsize=8, title="bars: 95 % bootstrap interval", title_fontsize=8)
+    right.set_xlabel("mean window fraction over learning rows (1: every row)")
+    right.set_ylabel("replay age, mean over learning rows (steps): circles")
+    violation_ax.set_ylabel("window_violation, mean over learning rows: squares")
+    for ax in (left, right):
+        ax.set_xlim(0, 1.05)
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -456,6 +565,9 @@ def write_report(runs_dir, out, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
                         f"{env}: ablation, {budget} steps, up to {n} seed{'s' * (n != 1)} (Fig. 3)", random)
         if {r["strategy"] for r in group} & {"pcper", "pc"}:
             plot_diagnostics(group, env, os.path.join(out, f"diagnostics{suffix}.png"))
+        if any(windowed(name) and fraction < BINDING for name, fraction, *_ in tradeoff_points(group, env)):
+            plot_tradeoff(group, env, os.path.join(out, f"tradeoff{suffix}.png"),
+                          f"{env}, {budget} steps: what the window buys and costs, up to {n} seed{'s' * (n != 1)}")
     return out
 
 

@@ -86,21 +86,23 @@ def test_grid_on_a_local_ray_instance(tmp_path):
     assert (run_dirs / "report" / "table.md").exists()
 
 
-def fake_run(root, env, replay, seed, evals, steps=None, name=None, zeta_target=0.04):
+def fake_run(root, env, replay, seed, evals, steps=None, name=None, zeta_target=0.04, window=1.0, age=40, **config):
     """A run folder whose evaluations (mean over agents) are `evals`, every 100 steps, with a budget
-    of `steps` (default: the steps its evaluations reach, so that it is finished)."""
-    folder = root / (name or f"{env}__{replay}__{seed}__x")
+    of `steps` (default: the steps its evaluations reach, so that it is finished); its rows log the
+    window fraction `window` (with a window_violation of 0.03 for pc and pcper) and replay age `age`."""
+    folder = root / (name or f"{env}__{replay}__{seed}__x" + "".join(f"_{v}" for v in config.values()))
     folder.mkdir(parents=True)
     steps = 100 * len(evals) if steps is None else steps
     (folder / "config.json").write_text(json.dumps(dict(env=env, replay=replay, seed=seed, steps=steps,
-                                                        zeta_target=zeta_target)))
+                                                        zeta_target=zeta_target, **config)))
+    violation = 0.03 if replay in ("pc", "pcper") else ""
     with open(folder / "progress.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["step", "eval_step", "eval_return_mean", "eval_return_sum", "zeta", "zeta_eff",
-                    "window_frac", "median_drift", "replay_age"])
+                    "window_frac", "median_drift", "replay_age", "window_violation"])
         for k, value in enumerate(evals):
             for step in (100 * k + 50, 100 * (k + 1)):  # two rows per evaluation, as with --log-every
-                w.writerow([step, 100 * (k + 1), value, 3 * value, 0.1, 0.2, 0.5, 0.05, 40])
+                w.writerow([step, 100 * (k + 1), value, 3 * value, 0.1, 0.2, window, 0.05, age, violation])
     return folder
 
 
@@ -227,6 +229,40 @@ def test_report_writes_every_figure(tmp_path):
     for name in ("curves.png", "ablation.png", "diagnostics.png"):
         with open(os.path.join(out, name), "rb") as f:
             assert f.read(8) == b"\x89PNG\r\n\x1a\n" and os.path.getsize(os.path.join(out, name)) > 10_000
+
+
+def window_study(root):
+    """uniform and per, and pcper with a quantile window of 0.2, 3 seeds each; the window's runs
+    replay younger rows (age 10 against 40)."""
+    for seed in range(3):
+        fake_run(root, "spread", "uniform", seed, [-30, -20 - seed])
+        fake_run(root, "spread", "per", seed, [-30, -18 - seed])
+        fake_run(root, "spread", "pcper", seed, [-30, [-12, -14, -19][seed]], window=0.2, age=10,
+                 controller="quantile", window_frac=0.2)
+
+
+def test_every_windowed_configuration_is_compared_with_uniform_and_per(tmp_path):
+    window_study(tmp_path)
+    text = report.table_markdown(report.load_runs(tmp_path), random_dir=str(tmp_path / "none"))
+    block = text.split("Each configuration with a consistency window")[1]
+    assert "uniform -21.00 (n=3), per -19.00 (n=3)" in block
+    assert "  - pcper quantile f=0.2: -15.00 (n=3)" in block
+    assert "vs uniform: +6.00" in block and "vs per: +4.00" in block and "P(pcper quantile f=0.2 > per)" in block
+
+
+def test_tradeoff_points_by_hand_and_the_figure_only_when_a_window_binds(tmp_path):
+    window_study(tmp_path / "runs")
+    points = {p[0]: p for p in report.tradeoff_points(report.load_runs(tmp_path / "runs"), "spread")}
+    name, fraction, value, (low, high), age, violation = points["pcper quantile f=0.2"]
+    assert fraction == pytest.approx(0.2) and age == 10 and violation == pytest.approx(0.03)
+    assert value == pytest.approx(report.iqm(np.array([-12, -14, -19]))) and low <= value <= high
+    assert points["per"][1] == 1.0 and np.isnan(points["per"][5]) and points["per"][4] == 40
+    out = report.write_report(str(tmp_path / "runs"), str(tmp_path / "out"))
+    assert "tradeoff.png" in os.listdir(out)
+    for seed in range(2):  # a window that holds every row: nothing to trade off
+        fake_run(tmp_path / "open", "spread", "pcper", seed, [-30, -20])
+        fake_run(tmp_path / "open", "spread", "per", seed, [-30, -20])
+    assert "tradeoff.png" not in os.listdir(report.write_report(str(tmp_path / "open"), str(tmp_path / "out2")))
 
 
 def test_no_ablation_figure_with_fewer_than_two_parts(tmp_path):
