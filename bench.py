@@ -8,13 +8,14 @@ Four parts:
 - replay: one buffer iteration (update_radius, sample(128), update(idx, td_error, psi_new)) for
   `pcper` and `per`, and `per`'s sum tree alone (sample(128), update(idx, td_error)), against
   uniform sample(128), at 1e5 and 1e6 Simple Spread-shaped rows;
-- masac: the stacked MASAC update against one module per network (PerAgentMASAC, below);
+- masac: the stacked MASAC update against one module per network (oracles.PerAgentMASAC), and
+  MATD3's update beside it;
 - cost (the paper's Section IV.C): per training update, each strategy's replay side (everything
   run.py's Run.learn does besides the MASAC update, plus the step's add) as a fraction of that update,
   by buffer size and agent count; the drift refresh's cost and the staleness it leaves; and run.py's
   training loop in steps per second per strategy; and the flat index's pcper iteration against
   the ladder's, by buffer size (also alone: --only flat; the replay side's share at 1e6 rows and 3
-  agents alone: --only share); and the window's violation rate under each drift refresh, read from
+  agents alone, every strategy's run alive and taking turns: --only share); and the window's violation rate under each drift refresh, read from
   the runs in results/window_checks (also alone: --only fidelity, which rewrites only that section);
 - checkpoint: the size of run.py's checkpoint files and the time to write and read them, by rows
   stored in a buffer of the paper's capacity."""
@@ -30,6 +31,7 @@ import torch
 import report
 import run
 from masac import MASAC
+from matd3 import MATD3
 from oracles import PerAgentMASAC, random_rows
 from pcper import STRATEGIES, ReplayBuffer
 
@@ -172,7 +174,8 @@ def update_flops(obs_dims, act_dims, state_dim, hidden, batch):
     return 2 * batch * (critic * (1 + 1 + 2 + 1 + 1) + actor * (2 + 2))
 
 
-def time_updates(learner, buf, iters):
+def update_times(learner, buf, iters):
+    """Seconds of each of iters updates (iters,), after a warm-up."""
     for _ in range(max(2, iters // 10)):
         learner.update(buf.sample(BATCH))
     times = []
@@ -181,7 +184,21 @@ def time_updates(learner, buf, iters):
         start = time.perf_counter()
         learner.update(batch)
         times.append(time.perf_counter() - start)
-    return float(np.median(times))
+    return np.array(times)
+
+
+def time_updates(learner, buf, iters):
+    return float(np.median(update_times(learner, buf, iters)))
+
+
+def time_matd3(learner, buf, iters):
+    """MATD3's critic-only and critic + actor updates, median seconds each, and their mean per update
+    (one actor step every policy_delay updates)."""
+    times = update_times(learner, buf, max(iters, 2 * learner.policy_delay))
+    # which timed updates ran the actor step: the k-th of them was update number n_updates - len + k + 1
+    actor = (np.arange(len(times)) + int(learner.n_updates) - len(times) + 1) % learner.policy_delay == 0
+    critic_only, both = float(np.median(times[~actor])), float(np.median(times[actor]))
+    return critic_only, both, ((learner.policy_delay - 1) * critic_only + both) / learner.policy_delay
 
 
 def matmul_gflops(size=2048, iters=5):
@@ -212,7 +229,7 @@ def bench_masac(iters, hidden):
     torch.manual_seed(0)
     tasks = {"3 agents (Simple Spread)": ([18] * 3, [5] * 3, 54),
              "6 agents (HalfCheetah 6x1)": ([9, 9, 8, 9, 9, 8], [1] * 6, 17)}
-    print(f"\nMASAC update, batch {BATCH}, hidden {hidden}x{hidden}, 1 torch thread (median of {iters})")
+    print(f"\nMASAC and MATD3 updates, batch {BATCH}, hidden {hidden}x{hidden}, 1 torch thread (median of {iters})")
     stacked_ms, all_flops = [], []
     for name, (obs_dims, act_dims, state_dim) in tasks.items():
         buf = random_rows(obs_dims, act_dims, state_dim, 4096)
@@ -228,6 +245,9 @@ def bench_masac(iters, hidden):
               f"stacked / per-agent {stacked / per_agent:.2f}")
         print(f"  {'':<27} stacked: {in_matmuls * 1e3:.2f} ms of it inside matmul kernels "
               f"({flops / in_matmuls / 1e9:.1f} GFLOP/s there)")
+        critic_only, both, mean = time_matd3(MATD3(obs_dims, act_dims, state_dim, hidden=hidden), buf, iters)
+        print(f"  {'':<27} MATD3: critic-only update {critic_only * 1e3:.2f} ms, critic + actor {both * 1e3:.2f} ms, "
+              f"{mean * 1e3:.2f} ms per update on average = {mean / stacked:.2f} x MASAC's")
     print(f"  6-agent / 3-agent stacked update: {stacked_ms[1] / stacked_ms[0]:.2f} "
           f"(their matmul FLOPs: {all_flops[1] / all_flops[0]:.2f})")
     print(f"  one 2048x2048 fp32 matmul, 1 thread: {matmul_gflops():.1f} GFLOP/s")
@@ -273,16 +293,14 @@ def one_transition(r):
     return obs, actions, rew, next_obs, state, next_state, terminated, psi
 
 
-def time_learn(r, iters):
-    """Seconds per training update of the replay side (one add, then everything Run.learn does
-    besides the MASAC update: controller, sample, priority and drift updates, ReF-ER's flags, the
-    drift refresh), as a mean: the refresh runs only every refresh_every updates, and the mean is what
-    it costs per update; and of the MASAC update, as a median. Both come from the same calls."""
+def learn_times(r, iters, warm):
+    """Seconds of the replay side (one add, then everything Run.learn does besides the MASAC update:
+    controller, sample, priority and drift updates, ReF-ER's flags, the drift refresh) and of the
+    MASAC update, per training update: (iters,) each, after `warm` untimed updates."""
     spent, totals = [], []
     update = r.learner.update
     r.learner.update = timed(update, spent)
     transition = one_transition(r)
-    warm = max(2, iters // 5)
     for _ in range(warm + iters):
         start = time.perf_counter()
         r.buffer.add(*transition)
@@ -290,7 +308,39 @@ def time_learn(r, iters):
         totals.append(time.perf_counter() - start)
     r.learner.update = update
     totals, spent = np.array(totals[warm:]), np.array(spent[warm:])
-    return float(np.mean(totals - spent)), float(np.median(spent))
+    return totals - spent, spent
+
+
+def time_learn(r, iters):
+    """The replay side per training update as a mean (the refresh runs only every refresh_every
+    updates, and the mean is what it costs per update), and the MASAC update as a median, from the
+    same calls."""
+    replay, update = learn_times(r, iters, max(2, iters // 5))
+    return float(np.mean(replay)), float(np.median(update))
+
+
+def bench_share(rows, iters, rounds, hidden):
+    """The replay side's share of the MASAC update at `rows` rows and 3 agents, every strategy's run
+    alive at once and the strategies taking turns `rounds` times, so that a drift in the machine's
+    speed touches them alike. Each share is against the median MASAC update over every strategy's
+    calls (the same network on the same batch shapes) and, in brackets, over its own calls."""
+    runs = {s: make_run(s, AGENTS, rows, hidden) for s in STRATEGIES}
+    for r in runs.values():
+        learn_times(r, 0, max(2, iters // 5))
+    times = {s: ([], []) for s in STRATEGIES}
+    for _ in range(rounds):
+        for s, r in runs.items():
+            replay, update = learn_times(r, max(1, iters // rounds), 0)
+            times[s][0].append(replay)
+            times[s][1].append(update)
+    update = float(np.median(np.concatenate([u for _, us in times.values() for u in us])))
+    print(f"\nReplay side per training update at {rows:.0e} rows, 3 agents, batch {BATCH}, {hidden}x{hidden}, "
+          f"1 torch thread: mean over {rounds} x {max(1, iters // rounds)} updates per strategy, strategies "
+          f"taking turns; MASAC update median over all of them {update * 1e3:.2f} ms")
+    for s, (replays, updates) in times.items():
+        replay, own = float(np.mean(np.concatenate(replays))), float(np.median(np.concatenate(updates)))
+        print(f"  {s:<8} {replay * 1e3:6.3f} ms = {100 * replay / update:5.1f} % of the update "
+              f"({100 * replay / own:5.1f} % of its own calls' {own * 1e3:.2f} ms)")
 
 
 def memory_available():
@@ -563,9 +613,9 @@ def main():
         bench_masac(*((5, 64) if args.quick else (100, 256)))
     if args.only in (None, "cost"):
         bench_cost(args.quick, out)
-    if args.only == "share":  # the first table of cost, at 1e6 rows and 3 agents alone
+    if args.only == "share":  # the first table of cost at 1e6 rows and 3 agents, the strategies taking turns
         torch.set_num_threads(1)
-        bench_overhead([10_000] if args.quick else [1_000_000], [3], 32 if args.quick else 208, 64 if args.quick else 256)
+        bench_share(*((10_000, 32, 2, 64) if args.quick else (1_000_000, 1200, 6, 256)))
     if args.only == "flat":  # also part of cost
         bench_flat([10_000] if args.quick else [10_000, 100_000, 1_000_000], 50 if args.quick else 2000)
     if args.only == "fidelity":  # also part of cost; read from runs, nothing timed

@@ -74,6 +74,69 @@ class StackedMLP(nn.Module):
         return x
 
 
+# --- stacked agents: the plumbing both learners (this file and matd3.py) use --------------------
+
+def register_agent_layout(module, act_dims):
+    """Buffers on module that place each agent's actions in the padded (n, B, a_max) layout:
+    act_mask (n, 1, a_max), 1 on real action dims; joint_index, where the real dims sit in the
+    flattened layout; own_slice (n, 1, sum A), 1 on agent i's own slice of the joint action."""
+    n, a_max = len(act_dims), max(act_dims)
+    module.register_buffer("act_mask", (torch.arange(a_max)[None, :] < torch.tensor(act_dims)[:, None])
+                           .float()[:, None, :])
+    module.register_buffer("joint_index", torch.tensor([i * a_max + d for i, a in enumerate(act_dims)
+                                                        for d in range(a)]))
+    owner = torch.repeat_interleave(torch.arange(n), torch.tensor(act_dims))
+    module.register_buffer("own_slice", (owner[None, :] == torch.arange(n)[:, None]).float()[:, None, :])
+
+
+def stack(arrays, width, device):
+    """Per-agent (B, d_i) arrays -> (n, B, width) float tensor on device, zero-padded."""
+    out = np.zeros((len(arrays), len(arrays[0]), width), np.float32)
+    for i, a in enumerate(arrays):  # a loop over the N agents: their sizes differ
+        out[i, :, :a.shape[1]] = a
+    return torch.from_numpy(out).to(device)
+
+
+def unstack(x, dims):
+    """(n, B, width) tensor -> per-agent (B, d_i) float32 arrays."""
+    x = x.detach().cpu().numpy()
+    return [x[i, :, :d] for i, d in enumerate(dims)]
+
+
+def joint_action(a, joint_index):
+    """Padded actions (n, B, a_max) -> the joint action (B, sum act_dims), in agent order."""
+    return a.permute(1, 0, 2).reshape(a.shape[1], -1)[:, joint_index]
+
+
+def twin_q(critic, n, state, joint):
+    """Twin critics of every agent, stacked as [agent 0..n-1 twin 1, agent 0..n-1 twin 2]: state
+    (B, S) and joint (m, B, sum A) with m in {1, n} -> (2, n, B). m = 1: every critic sees the same
+    joint action; m = n: agent i's twins see joint[i]."""
+    x = torch.cat([state.expand(joint.shape[0], -1, -1), joint], dim=-1)
+    return critic(x if x.shape[0] == 1 else x.repeat(2, 1, 1))[..., 0].view(2, n, -1)
+
+
+def batch_tensors(batch, obs_width, device, weights=None, mask=None):
+    """A Batch from pcper.ReplayBuffer as (n, B, ...) tensors on device, with the rows kept (mask,
+    default all) and their critic weights (weights times keep)."""
+    done = torch.as_tensor(batch.terminated, device=device)
+    keep = torch.ones(len(done), device=device) if mask is None else torch.as_tensor(mask, device=device).float()
+    return dict(obs=stack(batch.obs, obs_width, device), next_obs=stack(batch.next_obs, obs_width, device),
+                state=torch.as_tensor(batch.state, device=device),
+                next_state=torch.as_tensor(batch.next_state, device=device),
+                joint=torch.as_tensor(np.concatenate(batch.act, axis=1), device=device),
+                rew=torch.as_tensor(batch.rew, device=device).T, done=done, keep=keep,
+                w=keep if weights is None else keep * torch.as_tensor(weights, device=device),
+                rows=keep.sum().clamp(min=1.0), psi=batch.psi)
+
+
+@torch.no_grad()
+def polyak(target, source, tau):
+    """target <- (1 - tau) target + tau source, parameter by parameter."""
+    for t, s in zip(target.parameters(), source.parameters()):
+        t.lerp_(s, tau)  # a handful of stacked tensors: a plain loop costs nothing
+
+
 CORRECTIONS = ("none", "is", "refer")  # the loss side of the replay strategies
 
 
@@ -128,15 +191,8 @@ class MASAC(nn.Module):
         self.critic = StackedMLP(2 * n, [critic_in, hidden, hidden, 1], [critic_in] * (2 * n))
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.full((n,), math.log(alpha0)))
-        self.register_buffer("act_mask", (torch.arange(a_max)[None, :] < torch.tensor(act_dims)[:, None])
-                             .float()[:, None, :])  # (n, 1, a_max)
+        register_agent_layout(self, act_dims)
         self.register_buffer("target_entropy", -torch.tensor(act_dims, dtype=torch.float32))
-        # where each agent's real action dims sit in the padded (n, a_max) layout, flattened
-        self.register_buffer("joint_index", torch.tensor([i * a_max + d for i, a in enumerate(act_dims)
-                                                          for d in range(a)]))
-        # for agent i's actor loss: 1 on agent i's own slice of the joint action, 0 elsewhere
-        owner = torch.repeat_interleave(torch.arange(n), torch.tensor(act_dims))
-        self.register_buffer("own_slice", (owner[None, :] == torch.arange(n)[:, None]).float()[:, None, :])
         self.register_buffer("refer_beta", torch.full((n,), float(refer_beta0)))
         self.register_buffer("n_updates", torch.zeros((), dtype=torch.long))  # gradient steps, for c_max
         self.to(self.device)
@@ -145,24 +201,6 @@ class MASAC(nn.Module):
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=lr, fused=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=lr, fused=True)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=lr, fused=True)
-
-    # --- tensors in and out -------------------------------------------------------------------
-
-    def _stack(self, arrays, width):
-        """Per-agent (B, d_i) arrays -> (n, B, width) float tensor, zero-padded."""
-        out = np.zeros((self.n, len(arrays[0]), width), np.float32)
-        for i, a in enumerate(arrays):  # a loop over the N agents: their sizes differ
-            out[i, :, :a.shape[1]] = a
-        return torch.from_numpy(out).to(self.device)
-
-    def _unstack(self, x):
-        """(n, B, width) tensor -> per-agent (B, d_i) float32 arrays."""
-        x = x.detach().cpu().numpy()
-        return [x[i, :, :d] for i, d in enumerate(self.act_dims)]
-
-    def _joint(self, a):
-        """Padded actions (n, B, a_max) -> the joint action (B, sum act_dims), in agent order."""
-        return a.permute(1, 0, 2).reshape(a.shape[1], -1)[:, self.joint_index]
 
     # --- the policy ---------------------------------------------------------------------------
 
@@ -185,12 +223,13 @@ class MASAC(nn.Module):
         """obs: per-agent (B, o_i) or (o_i,) arrays. Returns per-agent actions in [-1, 1] and the
         snapshot psi (per-agent dicts of mean, log_std, u) that the buffer stores."""
         single = np.ndim(obs[0]) == 1
-        x = self._stack([np.atleast_2d(o) for o in obs], max(self.obs_dims))
+        x = stack([np.atleast_2d(o) for o in obs], max(self.obs_dims), self.device)
         mean, log_std = self.policy(x)
         u = mean if deterministic else mean + log_std.exp() * torch.randn_like(mean)
-        actions = self._unstack(torch.tanh(u))
-        psi = [dict(mean=m, log_std=s, u=z) for m, s, z in zip(self._unstack(mean), self._unstack(log_std),
-                                                               self._unstack(u))]
+        dims = self.act_dims
+        actions = unstack(torch.tanh(u), dims)
+        psi = [dict(mean=m, log_std=s, u=z) for m, s, z in zip(unstack(mean, dims), unstack(log_std, dims),
+                                                               unstack(u, dims))]
         if single:
             actions = [a[0] for a in actions]
             psi = [{k: v[0] for k, v in p.items()} for p in psi]
@@ -200,17 +239,10 @@ class MASAC(nn.Module):
     def snapshots(self, obs):
         """The current snapshot of every agent on per-agent obs (m, o_i), in one stacked pass:
         per-agent dicts of mean and log_std (m, a_i). For the buffer's drift refresh."""
-        mean, log_std = self.policy(self._stack(list(obs), max(self.obs_dims)))
-        return [dict(mean=m, log_std=s) for m, s in zip(self._unstack(mean), self._unstack(log_std))]
+        mean, log_std = self.policy(stack(list(obs), max(self.obs_dims), self.device))
+        return [dict(mean=m, log_std=s) for m, s in zip(unstack(mean, self.act_dims), unstack(log_std, self.act_dims))]
 
     # --- learning -----------------------------------------------------------------------------
-
-    def q_values(self, critic, state, joint):
-        """Twin critics of every agent: state (B, S) and joint (m, B, sum A) with m in {1, n}
-        -> (2, n, B). m = 1: every critic sees the same joint action; m = n: agent i's twins see
-        joint[i]."""
-        x = torch.cat([state.expand(joint.shape[0], -1, -1), joint], dim=-1)
-        return critic(x if x.shape[0] == 1 else x.repeat(2, 1, 1))[..., 0].view(2, self.n, -1)
 
     def update(self, batch, weights=None, mask=None, far_fraction=None):
         """One gradient step for every agent on a Batch from pcper.ReplayBuffer: critic, actor,
@@ -223,7 +255,7 @@ class MASAC(nn.Module):
         |y_i - Q_i^k|, psi_new (per-agent dicts of mean, log_std), and the correction's
         diagnostics (IS weights; ReF-ER's far flags (B, N), beta and c_max).
         """
-        b = self._tensors(batch, weights, mask)
+        b = batch_tensors(batch, max(self.obs_dims), self.device, weights, mask)
         # the current policy on the batch, with gradient: the critic step leaves the actors as they
         # are, so the actor step reuses this pass
         mean, log_std = self.policy(b["obs"])
@@ -233,26 +265,14 @@ class MASAC(nn.Module):
         logp = self._actor_step(b, mean, log_std, near, old, out)
         if self.autotune:
             self._alpha_step(logp, b)
-        self._polyak()
+        polyak(self.critic_target, self.critic, self.tau)
         if self.correction == "refer":
             self._refer_beta_step(near, far_fraction, out)
         self.n_updates += 1
         out.update(alpha=self.log_alpha.exp().tolist(), td_error=td,
-                   psi_new=[dict(mean=m, log_std=s) for m, s in zip(self._unstack(mean), self._unstack(log_std))])
+                   psi_new=[dict(mean=m, log_std=s) for m, s in zip(unstack(mean, self.act_dims),
+                                                                    unstack(log_std, self.act_dims))])
         return out
-
-    def _tensors(self, batch, weights, mask):
-        """The batch as (n, B, ...) tensors on the device, with the rows kept and their weights."""
-        dev, o_max = self.device, max(self.obs_dims)
-        done = torch.as_tensor(batch.terminated, device=dev)
-        keep = torch.ones(len(done), device=dev) if mask is None else torch.as_tensor(mask, device=dev).float()
-        return dict(obs=self._stack(batch.obs, o_max), next_obs=self._stack(batch.next_obs, o_max),
-                    state=torch.as_tensor(batch.state, device=dev),
-                    next_state=torch.as_tensor(batch.next_state, device=dev),
-                    joint=torch.as_tensor(np.concatenate(batch.act, axis=1), device=dev),
-                    rew=torch.as_tensor(batch.rew, device=dev).T, done=done, keep=keep,
-                    w=keep if weights is None else keep * torch.as_tensor(weights, device=dev),
-                    rows=keep.sum().clamp(min=1.0), psi=batch.psi)
 
     def _correction(self, b, mean, log_std, out):
         """The replay strategy's loss side: agent i's per-row critic weights (n, B), ReF-ER's near
@@ -261,7 +281,7 @@ class MASAC(nn.Module):
         if self.correction == "none":
             return critic_w, None, None
         a_max = max(self.act_dims)
-        old = {k: self._stack([p[k] for p in b["psi"]], a_max) for k in ("u", "mean", "log_std")}
+        old = {k: stack([p[k] for p in b["psi"]], a_max, self.device) for k in ("u", "mean", "log_std")}
         # pre-tanh likelihood ratios of the stored sample: the tanh Jacobians of both policies cancel
         log_ratio = (gaussian_log_prob(old["u"], mean.detach(), log_std.detach(), self.act_mask)
                      - gaussian_log_prob(old["u"], old["mean"], old["log_std"], self.act_mask))  # (n, B)
@@ -283,9 +303,10 @@ class MASAC(nn.Module):
         alpha = self.log_alpha.exp().detach()
         with torch.no_grad():
             next_a, next_logp = self.sample(*self.policy(b["next_obs"]))
-            q_next = self.q_values(self.critic_target, b["next_state"], self._joint(next_a)[None]).min(0).values
+            q_next = twin_q(self.critic_target, self.n, b["next_state"], joint_action(next_a, self.joint_index)[None])
+            q_next = q_next.min(0).values
             y = b["rew"] + self.gamma * (1.0 - b["done"]) * (q_next - alpha[:, None] * next_logp)
-        q = self.q_values(self.critic, b["state"], b["joint"][None])
+        q = twin_q(self.critic, self.n, b["state"], b["joint"][None])
         critic_loss = (((q - y) ** 2).sum(0) * critic_w).sum(-1) / b["rows"]  # (n,)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.sum().backward()
@@ -300,10 +321,10 @@ class MASAC(nn.Module):
         # so agent i's loss moves only agent i's policy
         alpha = self.log_alpha.exp().detach()
         a, logp = self.sample(mean, log_std)
-        fresh = self._joint(a)
+        fresh = joint_action(a, self.joint_index)
         joint_i = fresh.detach() + self.own_slice * (fresh - fresh.detach())  # (n, B, sum A)
         self.critic.requires_grad_(False)  # the actor step needs no critic weight gradients
-        q_pi = self.q_values(self.critic, b["state"], joint_i).min(0).values
+        q_pi = twin_q(self.critic, self.n, b["state"], joint_i).min(0).values
         terms = alpha[:, None] * logp - q_pi
         if self.correction == "refer":  # the KL term on every row, far ones included
             beta = self.refer_beta[:, None]
@@ -325,11 +346,6 @@ class MASAC(nn.Module):
         self.alpha_opt.zero_grad(set_to_none=True)
         alpha_loss.sum().backward()
         self.alpha_opt.step()
-
-    @torch.no_grad()
-    def _polyak(self):
-        for target, source in zip(self.critic_target.parameters(), self.critic.parameters()):
-            target.lerp_(source, self.tau)  # a handful of stacked tensors: a plain loop costs nothing
 
     @torch.no_grad()
     def _refer_beta_step(self, near, far_fraction, out):

@@ -60,7 +60,10 @@ def load_runs(runs_dir):
         runs.append(dict(dir=root, env=config["env"], replay=label(config), strategy=config["replay"],
                          seed=config["seed"], steps=config["steps"], reached=int(rows[-1]["step"]) if rows else 0,
                          learning_starts=config.get("learning_starts", 0), zeta_target=config.get("zeta_target"),
-                         rows=rows))
+                         algo=config.get("algo", "masac"), rows=rows))
+    if len({r["algo"] for r in runs}) > 1:  # learners side by side: their configurations stay apart
+        for r in runs:
+            r["replay"] += f" [{r['algo']}]" if r["algo"] != "masac" else ""
     return runs
 
 
@@ -293,7 +296,10 @@ def table_markdown(runs, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
     table, unfinished, duplicates = cells(runs, fraction)
     present = {name for t in table.values() for name in t}
     strategies = [s for s in STRATEGIES if s in present] + sorted(present - set(STRATEGIES))
-    lines = [f"Final return: per run, the mean of its evaluations (deterministic policy) in the last "
+    learners = sorted({r["algo"] for r in runs})
+    lines = [f"Learner: {', '.join(learners)}." + (" A configuration's name carries its learner unless it is "
+             "masac." if len(learners) > 1 else ""), "",
+             f"Final return: per run, the mean of its evaluations (deterministic policy) in the last "
              f"{100 * fraction:g} % of its steps, at least one; per cell, mean ± std over seeds (n seeds), "
              f"then the interquartile mean (IQM) with a 95 % bootstrap interval over seeds. 'curve' is "
              "the mean of every evaluation of a run (the area under its curve), mean ± std over seeds. "

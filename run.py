@@ -1,4 +1,4 @@
-"""Train and evaluate MASAC with a replay strategy on one of the paper's tasks.
+"""Train and evaluate MASAC (or MATD3: --algo matd3) with a replay strategy on one of the paper's tasks.
 
     python run.py --env spread                      # MASAC + PC-PER, the paper's settings and budget
     python run.py --env hopper --replay uniform --steps 50000 --seed 3
@@ -32,9 +32,15 @@ import torch
 import report
 from envs import OPTION_RANGES, TASKS, make_env
 from masac import MASAC
+from matd3 import MATD3
 from pcper import CONSISTENCY_TARGET, CONTROLLERS, INDEXES, STRATEGIES, ReplayBuffer
 
 # what --resume may be given: how far and how the run goes on, never what it is (config.json holds that)
+# the learners, and the drift kind of the snapshot each stores: KL for MASAC's Gaussians, L2 for MATD3
+ALGOS = {"masac": "gaussian", "matd3": "deterministic"}
+# settings added after runs were recorded, with the value every earlier run had
+LATER_SETTINGS = dict(algo="masac", drift="gaussian", explore_std=0.1, target_std=0.2, target_clip=0.5,
+                      policy_delay=2)
 RESUME_FLAGS = ("--steps", "--stop-at", "--checkpoint-minutes", "--no-progress")
 BUDGETS = {"spread": 400_000, "multiwalker": 300_000, "halfcheetah": 400_000, "hopper": 400_000, "pusher": 300_000}
 
@@ -118,6 +124,8 @@ def build_parser():
                       "random play, the report's reference.")
     a = p.add_argument
     a("--env", choices=list(TASKS), default="spread", help="the task")
+    a("--algo", choices=list(ALGOS), default="masac",
+      help="the learner: masac (tanh-Gaussian actors, KL drift) or matd3 (deterministic actors, L2 drift)")
     a("--env-option", type=env_option, action="append", default=[], metavar="KEY=VALUE",
       help="a task option, e.g. N=4 or max_cycles=50 (spread), n_walkers=4, agent_obsk=2")
     a("--replay", type=replay_list, default=["pcper"],
@@ -145,8 +153,12 @@ def build_parser():
     a("--gamma", type=positive(float), default=0.99, help="discount, in (0, 1]")
     a("--tau", type=positive(float), default=0.005, help="Polyak coefficient of the target critics, in (0, 1]")
     a("--hidden", type=positive(int), default=256, help="units in each of the two hidden layers")
-    a("--alpha", dest="alpha0", type=positive(float), default=1.0, help="initial entropy coefficient")
-    a("--no-autotune", dest="autotune", action="store_false", help="keep alpha fixed")
+    a("--alpha", dest="alpha0", type=positive(float), default=1.0, help="masac: initial entropy coefficient")
+    a("--no-autotune", dest="autotune", action="store_false", help="masac: keep alpha fixed")
+    a("--explore-std", type=positive(float), default=0.1, help="matd3: Gaussian exploration noise, in action units")
+    a("--target-std", type=positive(float), default=0.2, help="matd3: target policy smoothing noise")
+    a("--target-clip", type=positive(float), default=0.5, help="matd3: clip of the smoothing noise")
+    a("--policy-delay", type=positive(int), default=2, help="matd3: critic updates per actor and target update")
     a("--zeta-target", type=positive(float), default=None,
       help=f"PC-PER target drift (default: the paper's 0.04; {CONSISTENCY_TARGET} with --controller consistency)")
     a("--controller", choices=list(CONTROLLERS), default="paper",
@@ -195,6 +207,9 @@ def build_parser():
 def check_args(parser, args):
     """What argparse's types cannot see; failures are one-line errors with exit status 2. Runs
     before a run folder is made, so a start that fails leaves nothing behind."""
+    if args.algo == "matd3" and args.replay in ("is", "refer"):
+        parser.error(f"--replay {args.replay} corrects by behaviour likelihoods, which matd3's deterministic "
+                     "policies do not have; with --algo matd3 use uniform, per, pc or pcper")
     if not 0 <= args.refer_beta0 <= 1:
         parser.error(f"--refer-beta0 must be in [0, 1]; got {args.refer_beta0}")
     if not args.window_frac <= 1:
@@ -310,6 +325,20 @@ def fmt(x):
     return f"{x:.6g}" if isinstance(x, float) else str(x)
 
 
+def learner(args, e):
+    """The run's learner on env e's sizes: MASAC with the replay strategy's loss side, or MATD3."""
+    if args.algo == "matd3":
+        return MATD3(e.obs_dims, e.act_dims, e.state_dim, hidden=args.hidden, lr=args.lr, gamma=args.gamma,
+                     tau=args.tau, explore_std=args.explore_std, target_std=args.target_std,
+                     target_clip=args.target_clip, policy_delay=args.policy_delay, device=args.device)
+    return MASAC(e.obs_dims, e.act_dims, e.state_dim, hidden=args.hidden, lr=args.lr, gamma=args.gamma,
+                 tau=args.tau, alpha0=args.alpha0, autotune=args.autotune, device=args.device,
+                 correction=args.replay if args.replay in ("is", "refer") else "none",
+                 is_clip=args.is_clip, is_normalize=args.is_normalize, refer_c=args.refer_c,
+                 refer_a=args.refer_a, refer_d=args.refer_d, refer_eta=args.refer_eta,
+                 refer_beta0=args.refer_beta0)
+
+
 class Run:
     """One training run: the env, learner, buffer and the loop's bookkeeping, all checkpointable."""
 
@@ -319,13 +348,8 @@ class Run:
         torch.set_num_threads(args.threads)
         self.env, self.eval_env = task_env(args), task_env(args)
         e = self.env
-        self.learner = MASAC(e.obs_dims, e.act_dims, e.state_dim, hidden=args.hidden, lr=args.lr, gamma=args.gamma,
-                             tau=args.tau, alpha0=args.alpha0, autotune=args.autotune, device=args.device,
-                             correction=args.replay if args.replay in ("is", "refer") else "none",
-                             is_clip=args.is_clip, is_normalize=args.is_normalize, refer_c=args.refer_c,
-                             refer_a=args.refer_a, refer_d=args.refer_d, refer_eta=args.refer_eta,
-                             refer_beta0=args.refer_beta0)
-        self.buffer = ReplayBuffer(e.obs_dims, e.act_dims, e.state_dim, args.buffer_size, kind="gaussian",
+        self.learner = learner(args, e)
+        self.buffer = ReplayBuffer(e.obs_dims, e.act_dims, e.state_dim, args.buffer_size, kind=ALGOS[args.algo],
                                    strategy=args.replay, zeta_target=args.zeta_target, kappa=args.kappa,
                                    alpha=args.per_alpha, eps=args.per_eps, beta0=args.per_beta0,
                                    beta_steps=max(1, args.steps - args.learning_starts), min_window=args.min_window,
@@ -466,12 +490,14 @@ class Run:
         if mask is not None:  # consistent() has just refreshed the batch's drift
             fresh = buf.drift[batch.idx]
         fidelity = window_fidelity(cached, fresh, buf.zeta_eff) if buf.windowed else (float("nan"),) * 2
-        self.fidelity.append([*fidelity, *(float(p["log_std"].mean()) for p in out["psi_new"])])
+        self.fidelity.append([*fidelity, *(float(p["log_std"].mean()) for p in out["psi_new"] if "log_std" in p)])
         if refer:
             buf.set_far(batch.idx, out["far"])
         if buf.windowed:  # only pc and pcper read the cached drift of rows they did not just replay
             buf.refresh_drift(learner.snapshots, joint=True)  # every agent in one stacked pass
-        self.losses.append((np.mean(out["critic_loss"]), np.mean(out["actor_loss"]), out["alpha"]))
+        # matd3: no actor loss on a critic-only step, and no entropy coefficient
+        self.losses.append((np.mean(out["critic_loss"]), None if out["actor_loss"] is None else np.mean(out["actor_loss"]),
+                            out.get("alpha")))
         if self.args.replay == "is":
             self.diagnostics.append([np.mean(out[k]) for k in ("is_weight_mean", "is_weight_max", "is_ess")])
 
@@ -479,18 +505,21 @@ class Run:
         s = self.buffer.stats()
         finished = np.mean(self.finished, axis=0) if self.finished else None
         losses = self.losses
-        alphas = np.mean([a for *_, a in losses], axis=0) if losses else [float("nan")] * self.env.n_agents
+        actor_losses = [a for _, a, _ in losses if a is not None]
+        alphas = [a for *_, a in losses if a is not None]
+        alphas = np.mean(alphas, axis=0) if alphas else [float("nan")] * self.env.n_agents
         row = dict(step=self.step, episodes=self.episode,
                    episode_return_mean=float(finished.mean()) if finished is not None else None,
                    episode_return_sum=float(finished.sum()) if finished is not None else None,
                    eval_step=self.last_eval[0], eval_return_mean=self.last_eval[1], eval_return_sum=self.last_eval[2],
                    critic_loss=float(np.mean([c for c, _, _ in losses])) if losses else None,
-                   actor_loss=float(np.mean([a for _, a, _ in losses])) if losses else None,
+                   actor_loss=float(np.mean(actor_losses)) if actor_losses else None,
                    zeta=s["zeta"], zeta_eff=s["zeta_eff"], window_frac=s["window_frac"],
                    median_drift=s["median_drift"], replay_age=s["sample_age"],
                    drift_staleness=s["sample_drift_staleness"],
                    strict_dropped=float(np.mean(self.dropped)) if self.dropped else None)
-        row.update({f"alpha_{i}": float(a) for i, a in enumerate(alphas)})
+        if self.args.algo == "masac":
+            row.update({f"alpha_{i}": float(a) for i, a in enumerate(alphas)})
         with np.errstate(all="ignore"), warnings.catch_warnings():  # a column of nan (no drift yet) stays nan
             warnings.simplefilter("ignore", RuntimeWarning)
             fidelity = np.nanmean(self.fidelity, axis=0) if self.fidelity else [None] * (2 + self.env.n_agents)
@@ -677,7 +706,7 @@ def read_config(path):
         config = json.load(f)
     if not isinstance(config, dict):
         raise ValueError(f"expected a JSON object of settings; got {type(config).__name__}")
-    return config
+    return {**LATER_SETTINGS, **config}
 
 
 def write_json(path, data):
@@ -692,6 +721,7 @@ def single_run_config(args):
     launch = ("resume", "stop_at", "checkpoint_minutes", "progress", "seeds", "workers", "ray")
     config = {k: v for k, v in vars(args).items() if k not in launch}
     config["env_option"] = [list(o) for o in config["env_option"]]
+    config["drift"] = ALGOS[args.algo]  # the buffer's drift kind: KL (gaussian) or L2 (deterministic)
     return config
 
 

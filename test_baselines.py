@@ -9,7 +9,7 @@ import torch
 from torch.distributions import Normal, kl_divergence
 
 from oracles import random_rows
-from masac import MASAC, gaussian_kl, is_weights, refer_near
+from masac import MASAC, gaussian_kl, is_weights, refer_near, stack
 from pcper import ReplayBuffer
 
 TWO = ([4, 3], [2, 1], 5)  # two agents, unequal sizes
@@ -39,7 +39,7 @@ def test_is_weight_matches_hand_computation_and_torch_distributions():
     torch.manual_seed(1)
     learner = MASAC(*TWO, hidden=16, correction="is", is_normalize=False, lr=0.0)
     batch = random_rows(*TWO, 16).sample(16)
-    obs = learner._stack(batch.obs, 4)
+    obs = stack(batch.obs, 4, learner.device)
     with torch.no_grad():
         mean, log_std = learner.policy(obs)
     log_ratio = []
