@@ -38,7 +38,7 @@ AGGREGATION = {"spread": "mean", "multiwalker": "sum", "halfcheetah": "mean", "h
 BASELINES = ("uniform", "is", "refer")  # what PC-PER is compared with in Table I
 ABLATIONS = ("pc", "per", "uniform")  # Fig. 3: PC-PER against its parts
 CONTROLS = ("uniform", "per")  # what every windowed configuration is compared with
-BINDING = 0.95  # tradeoff.png is drawn when some configuration's mean window fraction is below this
+BINDING = 0.6  # a window that holds less of the buffer binds; tradeoff.png needs one that does on average
 FINAL_FRACTION = 0.1  # the final return: the evaluations in the last 10 % of a run's steps
 LEVEL = 0.95
 RESAMPLES = 4000
@@ -90,12 +90,14 @@ def colour(name, names):
 
 
 def window_means(run):
-    """The mean window fraction and window_violation over a run's learning rows (nan if not logged)."""
+    """Over a run's learning rows: the mean window fraction, the mean window_violation and the share
+    of rows whose window held less than BINDING of the buffer (nan where not logged)."""
     rows = [r for r in run["rows"] if int(r["step"]) > run["learning_starts"] and r.get("window_violation")]
     if not rows:
-        return float("nan"), float("nan")
-    return (float(np.mean([float(r["window_frac"]) for r in rows])),
-            float(np.mean([float(r["window_violation"]) for r in rows])))
+        return float("nan"), float("nan"), float("nan")
+    fractions = np.array([float(r["window_frac"]) for r in rows])
+    return (float(fractions.mean()), float(np.mean([float(r["window_violation"]) for r in rows])),
+            float(np.mean(fractions < BINDING)))
 
 
 def evaluations(run, aggregation):
@@ -284,7 +286,8 @@ def cell_text(cell, env, s):
     text += f"<br>curve {curve.mean():.2f}" + (f" ± {curve.std(ddof=1):.2f}" if len(curve) > 1 else "")
     window = np.array([x["window"] for x in cell.values()])
     if not np.isnan(window).all():
-        text += f"<br>window {np.nanmean(window[:, 0]):.2f}, violation {np.nanmean(window[:, 1]):.3f}"
+        text += (f"<br>window {np.nanmean(window[:, 0]):.2f} (below {BINDING:g} in {100 * np.nanmean(window[:, 2]):.0f} % "
+                 f"of rows), violation {np.nanmean(window[:, 1]):.3f}")
     if s in PAPER.get(env, {}):
         text += f"<br>paper: {PAPER[env][s]}"
     return text
@@ -305,7 +308,8 @@ def table_markdown(runs, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
              "the mean of every evaluation of a run (the area under its curve), mean ± std over seeds. "
              "Aggregation over agents: the mean for spread and the MaMuJoCo tasks, the sum for multiwalker "
              "(see the README's Departures). 'paper' is Table I at the paper's budget (300k or 400k steps). "
-             "'window': for pc and pcper, the mean window fraction and window_violation over learning rows.", "",
+             "'window': for pc and pcper, over learning rows, the mean window fraction, the share of rows "
+             f"whose window held less than {BINDING:g} of the buffer, and the mean window_violation.", "",
              "| task | steps | agents | " + " | ".join(strategies) + " | random play |",
              "|---|---|---|" + "---|" * (len(strategies) + 1)]
     for (env, budget), by_replay in table.items():

@@ -244,6 +244,7 @@ def window_study(root):
 def test_every_windowed_configuration_is_compared_with_uniform_and_per(tmp_path):
     window_study(tmp_path)
     text = report.table_markdown(report.load_runs(tmp_path), random_dir=str(tmp_path / "none"))
+    assert "window 0.20 (below 0.6 in 100 % of rows), violation 0.030" in text
     block = text.split("Each configuration with a consistency window")[1]
     assert "uniform -21.00 (n=3), per -19.00 (n=3)" in block
     assert "  - pcper quantile f=0.2: -15.00 (n=3)" in block
