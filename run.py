@@ -522,7 +522,8 @@ class Run:
             row.update({f"alpha_{i}": float(a) for i, a in enumerate(alphas)})
         with np.errstate(all="ignore"), warnings.catch_warnings():  # a column of nan (no drift yet) stays nan
             warnings.simplefilter("ignore", RuntimeWarning)
-            fidelity = np.nanmean(self.fidelity, axis=0) if self.fidelity else [None] * (2 + self.env.n_agents)
+            spreads = self.env.n_agents if self.args.algo == "masac" else 0  # log_std_i: MASAC's Gaussians only
+            fidelity = np.nanmean(self.fidelity, axis=0) if self.fidelity else [None] * (2 + spreads)
         row.update({f"log_std_{i}": v for i, v in enumerate(fidelity[2:])})
         if self.buffer.windowed:  # how faithful the window is: see the README's progress.csv columns
             n = self.buffer.size

@@ -2,6 +2,7 @@
 hand; the delayed actor and target updates; the L2 drift of a deterministic buffer against a
 brute-force recount; and matd3 runs through run.py on every task, resumed exactly."""
 
+import csv
 import json
 import os
 from types import SimpleNamespace
@@ -109,11 +110,15 @@ def test_a_deterministic_buffers_drift_is_the_l2_distance_averaged_over_agents()
 
 @pytest.mark.parametrize("env", list(envs.TASKS))
 def test_a_short_matd3_pcper_run_on_each_task(tmp_path, env):
-    run_dir = train(tmp_path, "--env", env, "--algo", "matd3", "--replay", "pcper", "--steps", "120")
+    run_dir = train(tmp_path, "--env", env, "--algo", "matd3", "--replay", "pcper", "--steps", "150",
+                    "--learning-starts", "60")  # a row before learning and two after
     config = json.load(open(os.path.join(run_dir, "config.json")))
     assert config["algo"] == "matd3" and config["drift"] == "deterministic"
+    with open(os.path.join(run_dir, "progress.csv"), newline="") as f:
+        lines = list(csv.reader(f))
+    assert len(lines) == 4 and {len(line) for line in lines} == {len(lines[0])}  # every row fits the header
     last = rows(run_dir)[-1]
-    assert last["step"] == "120" and float(last["critic_loss"]) >= 0 and float(last["median_drift"]) > 0
+    assert last["step"] == "150" and float(last["critic_loss"]) >= 0 and float(last["median_drift"]) > 0
     assert "alpha_0" not in last and "log_std_0" not in last
 
 
