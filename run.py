@@ -35,12 +35,12 @@ from masac import MASAC
 from matd3 import MATD3
 from pcper import CONSISTENCY_TARGET, CONTROLLERS, INDEXES, STRATEGIES, ReplayBuffer
 
-# what --resume may be given: how far and how the run goes on, never what it is (config.json holds that)
 # the learners, and the drift kind of the snapshot each stores: KL for MASAC's Gaussians, L2 for MATD3
 ALGOS = {"masac": "gaussian", "matd3": "deterministic"}
 # settings added after runs were recorded, with the value every earlier run had
 LATER_SETTINGS = dict(algo="masac", drift="gaussian", explore_std=0.1, target_std=0.2, target_clip=0.5,
                       policy_delay=2)
+# what --resume may be given: how far and how the run goes on, never what it is (config.json holds that)
 RESUME_FLAGS = ("--steps", "--stop-at", "--checkpoint-minutes", "--no-progress")
 BUDGETS = {"spread": 400_000, "multiwalker": 300_000, "halfcheetah": 400_000, "hopper": 400_000, "pusher": 300_000}
 
@@ -496,8 +496,8 @@ class Run:
         if buf.windowed:  # only pc and pcper read the cached drift of rows they did not just replay
             buf.refresh_drift(learner.snapshots, joint=True)  # every agent in one stacked pass
         # matd3: no actor loss on a critic-only step, and no entropy coefficient
-        self.losses.append((np.mean(out["critic_loss"]), None if out["actor_loss"] is None else np.mean(out["actor_loss"]),
-                            out.get("alpha")))
+        actor_loss = None if out["actor_loss"] is None else np.mean(out["actor_loss"])
+        self.losses.append((np.mean(out["critic_loss"]), actor_loss, out.get("alpha")))
         if self.args.replay == "is":
             self.diagnostics.append([np.mean(out[k]) for k in ("is_weight_mean", "is_weight_max", "is_ess")])
 
