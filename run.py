@@ -107,11 +107,17 @@ def replay_list(text):
 
 
 def seed_list(text):
-    """--seeds: a count K (seeds 0..K-1) or a comma-separated list of seeds."""
+    """--seeds: a count K (seeds 0..K-1), a range A-B (seeds A..B, both included: a grid finished in
+    pieces, or one seed alone) or a comma-separated list of seeds."""
     try:
-        seeds = list(range(int(text))) if "," not in text else [int(t) for t in text.split(",")]
+        if "-" in text.lstrip("-"):
+            first, last = (int(t) for t in text.split("-", 1))
+            seeds = list(range(first, last + 1))
+        else:
+            seeds = list(range(int(text))) if "," not in text else [int(t) for t in text.split(",")]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a count or a comma-separated list of seeds; got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected a count, a range A-B or a comma-separated list of seeds; "
+                                         f"got {text!r}")
     if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
         raise argparse.ArgumentTypeError(f"expected at least one distinct seed >= 0; got {text!r}")
     return seeds
@@ -135,7 +141,7 @@ def build_parser():
       help="environment steps (default: the paper's budget for the task)")
     a("--seed", type=non_negative_int, default=0, help="seeds the env, the networks and the buffer")
     a("--seeds", type=seed_list, default=None,
-      help="run a grid over seeds: a count K (seeds 0..K-1) or a comma-separated list")
+      help="run a grid over seeds: a count K (seeds 0..K-1), a range A-B or a comma-separated list")
     a("--workers", type=positive(int), default=1, help="grid runs in parallel, each a process with --threads threads")
     a("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
       help="run the grid's runs as tasks on a Ray cluster at ADDRESS (no address: start a local Ray instance)")

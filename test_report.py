@@ -20,10 +20,11 @@ def test_grid_expansion():
     assert run.replay_list("pcper,uniform") == ["pcper", "uniform"]
     assert run.seed_list("5") == [0, 1, 2, 3, 4]
     assert run.seed_list("0,3,7") == [0, 3, 7]
+    assert run.seed_list("5-7") == [5, 6, 7] and run.seed_list("4-4") == [4]
     for bad in ("pcper,prioritized", ""):
         with pytest.raises(Exception, match="invalid choice"):
             run.replay_list(bad)
-    for bad in ("x", "1,1", "-2,3", "0"):
+    for bad in ("x", "1,1", "-2,3", "0", "3-1", "1-x", "-1-2"):
         with pytest.raises(Exception, match="seed"):
             run.seed_list(bad)
 
