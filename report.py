@@ -545,6 +545,9 @@ def plot_tradeoff(runs, env, path, title):
     for ax in (left, right):
         ax.set_xlim(0, 1.05)
         ax.grid(alpha=0.3)
+    right.set_ylim(bottom=0)  # both from 0, so that a small difference looks small
+    violations = [p[5] for p in points if p[5] == p[5]]
+    violation_ax.set_ylim(0, 1.3 * max(violations + [0.01]))
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
