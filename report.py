@@ -140,7 +140,8 @@ def cells(runs, fraction=FINAL_FRACTION):
             continue
         aggregation = AGGREGATION[run["env"]]
         cell[run["seed"]] = dict(final=final_return(run, aggregation, fraction),
-                                 curve=curve_mean(run, aggregation), window=window_means(run), dir=run["dir"])
+                                 curve=curve_mean(run, aggregation), window=window_means(run),
+                                 age=learning_mean(run, "replay_age"), dir=run["dir"])
     return dict(sorted(table.items())), unfinished, duplicates
 
 
@@ -288,6 +289,9 @@ def cell_text(cell, env, s):
     if not np.isnan(window).all():
         text += (f"<br>window {np.nanmean(window[:, 0]):.2f} (below {BINDING:g} in {100 * np.nanmean(window[:, 2]):.0f} % "
                  f"of rows), violation {np.nanmean(window[:, 1]):.3f}")
+    age = np.array([x["age"] for x in cell.values()])
+    if not np.isnan(age).all():
+        text += f"<br>replay age {np.nanmean(age):.0f}"
     if s in PAPER.get(env, {}):
         text += f"<br>paper: {PAPER[env][s]}"
     return text
@@ -309,7 +313,8 @@ def table_markdown(runs, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
              "Aggregation over agents: the mean for spread and the MaMuJoCo tasks, the sum for multiwalker "
              "(see the README's Departures). 'paper' is Table I at the paper's budget (300k or 400k steps). "
              "'window': for pc and pcper, over learning rows, the mean window fraction, the share of rows "
-             f"whose window held less than {BINDING:g} of the buffer, and the mean window_violation.", "",
+             f"whose window held less than {BINDING:g} of the buffer, and the mean window_violation. 'replay age': "
+             "the mean age in steps of the replayed rows over learning rows, mean over seeds.", "",
              "| task | steps | agents | " + " | ".join(strategies) + " | random play |",
              "|---|---|---|" + "---|" * (len(strategies) + 1)]
     for (env, budget), by_replay in table.items():
