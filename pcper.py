@@ -42,6 +42,7 @@ Safeguards beyond Algorithm 1 (each can be switched off; the README's "Departure
     refresh_every=1` recomputes the whole buffer each update: Algorithm 1 taken literally).
 """
 
+import bisect
 import inspect
 import json
 import math
@@ -251,17 +252,23 @@ class Measured:
 
     def __init__(self, capacity):
         self.flags = np.zeros(capacity, bool)
-        self.unmeasured = 0  # stored rows not measured yet
+        self.count = self.size = 0  # stored rows measured, and stored rows
 
-    def added(self, rows, size_before):
-        """rows (m,), distinct, now hold new transitions; those below size_before were overwritten."""
-        counted = (rows < size_before) & ~self.flags[rows]  # overwritten placeholders, counted already
-        self.unmeasured += len(rows) - int(counted.sum())
+    @property
+    def unmeasured(self):
+        """Stored rows not measured yet."""
+        return self.size - self.count
+
+    def added(self, rows, size):
+        """rows (m,), distinct, now hold new transitions, and `size` rows are stored. Rows never
+        stored are unflagged, so only overwritten measured rows change the count."""
+        self.count -= int(np.count_nonzero(self.flags[rows]))
         self.flags[rows] = False
+        self.size = size
 
     def measure(self, rows):
         """rows (m,), distinct, have just had their drift computed."""
-        self.unmeasured -= int(np.count_nonzero(~self.flags[rows]))
+        self.count += len(rows) - int(np.count_nonzero(self.flags[rows]))
         self.flags[rows] = True
 
 
@@ -352,6 +359,7 @@ class LadderIndex:
         self.ladder, self.drift = ladder, drift
         # windowed: one bucket per tabulated rung plus one above them; then one more for empty rows
         self._n_buckets = len(ladder.zetas) + 1 if ladder is not None else 1
+        self._zetas = ladder.zetas.tolist() if ladder is not None else None  # for one row's bucket, by bisect
         self._empty = self._n_buckets
         n_blocks = -(-capacity // FAN)
         # float32 halves the memory a draw touches; the sums over blocks are kept in float64
@@ -382,6 +390,8 @@ class LadderIndex:
 
     def set(self, rows, priority):
         """Give unique rows (m,) the bucket of their drift and priority (m,), keeping every sum in step."""
+        if len(rows) == 1:
+            return self._set_one(int(rows[0]), float(np.float32(priority[0])))
         bucket = self.ladder.bucket(self.drift[rows]) if self.ladder is not None else np.zeros(len(rows), np.int8)
         priority = priority.astype(np.float32)  # the sums add exactly the values stored
         old_bucket, old_p = self.bucket[rows], self.priority[rows].astype(np.float64)
@@ -398,6 +408,25 @@ class LadderIndex:
         if self._block_min is not None:
             self._used = max(self._used, int(blocks.max()) + 1)
             self._refresh_min(np.concatenate([old_bucket, bucket]), np.concatenate([blocks, blocks]))
+
+    def _set_one(self, row, priority):
+        """set() for one row (every environment step's add) in Python scalars: the same float64
+        sums, without the dozens of array calls that cost far more than the arithmetic."""
+        bucket = bisect.bisect_left(self._zetas, float(self.drift[row])) if self.ladder is not None else 0
+        old_bucket, old_p, block = int(self.bucket[row]), float(self.priority[row]), row // FAN
+        self._bucket_mass[block, old_bucket] -= old_p
+        self._bucket_mass[block, bucket] += priority
+        self._count[old_bucket] -= 1
+        self._count[bucket] += 1
+        level = self._window_level
+        delta, node = priority * (bucket <= level) - old_p * (old_bucket <= level), block
+        for mass in self._mass:
+            mass[node] += delta
+            node //= FAN
+        self.bucket[row], self.priority[row] = bucket, priority
+        if self._block_min is not None:
+            self._used = max(self._used, block + 1)
+            self._refresh_min(np.array([old_bucket, bucket]), np.array([block, block]))
 
     def _add_mass(self, blocks, delta):
         """Add delta (m,) of window mass to blocks (m,) and their ancestors (duplicates add up)."""
@@ -578,11 +607,6 @@ def _check_int(name, value, low):
     return int(value)
 
 
-def _check_finite(name, x):
-    if not np.isfinite(x).all():
-        raise ValueError(f"{name} contains NaN or inf")
-
-
 def _check_settings(strategy, kind, obs_dims, act_dims, zeta_target, kappa, alpha, eps, beta0, refresh_rows, index):
     """ReplayBuffer's settings that are not plain counts; a ValueError names the first bad one."""
     for name, value, allowed in (("strategy", strategy, STRATEGIES), ("kind", kind, POLICY_KINDS),
@@ -632,32 +656,24 @@ def _layout(obs_dims, act_dims, state_dim, kind):
 
 
 def _rows(name, x, width, n):
-    """x as (n, width) float32, checked finite; one row may come as (width,)."""
-    a = np.asarray(x, np.float32)
+    """x as an (n, width) array, its shape checked; one row may come as (width,)."""
+    a = np.asarray(x)
     if a.shape != (n, width) and not (n == 1 and a.shape == (width,)):
         raise ValueError(f"{name} must have shape ({n}, {width}); got {a.shape}")
-    _check_finite(name, a)
     return a.reshape(n, width)
 
 
-def _side_by_side(name, xs, dims, n, check=True, dtype=np.float32):
-    """A per-agent list of (n, dims[i]) arrays (checked, and with check, finite) side by side:
-    (n, sum dims)."""
+def _per_agent(name, xs, dims, n):
+    """A per-agent list of arrays, their shapes checked: the list of (n, dims[i]) arrays (one row
+    may come as (dims[i],))."""
     if not isinstance(xs, (list, tuple)) or len(xs) != len(dims):
         got = f"{type(xs).__name__} of length {len(xs)}" if hasattr(xs, "__len__") else type(xs).__name__
         raise ValueError(f"{name} must be a list of {len(dims)} per-agent arrays; got {got}")
-    xs = [np.asarray(x) for x in xs]
-    for i, (x, d) in enumerate(zip(xs, dims)):
-        if x.shape != (n, d) and not (n == 1 and x.shape == (d,)):
-            raise ValueError(f"{name}[{i}] must have shape ({n}, {d}); got {x.shape}")
-    side_by_side = np.concatenate([x.reshape(n, d) for x, d in zip(xs, dims)], axis=1, dtype=dtype)
-    if check:
-        _check_finite(name, side_by_side)
-    return side_by_side
+    return [_rows(f"{name}[{i}]", x, d, n) for i, (x, d) in enumerate(zip(xs, dims))]
 
 
-def _snapshot(name, psi, act_dims, n, keys, kind, check=True, dtype=np.float32):
-    """A per-agent list of snapshot dicts, checked: {key: (n, sum act_dims)}."""
+def _snapshot(name, psi, act_dims, n, keys, kind):
+    """A per-agent list of snapshot dicts, checked: {key: per-agent list of (n, A_i) arrays}."""
     if not isinstance(psi, (list, tuple)) or len(psi) != len(act_dims):
         raise ValueError(f"{name} must be a list of {len(act_dims)} per-agent dicts")
     for i, p in enumerate(psi):
@@ -665,7 +681,7 @@ def _snapshot(name, psi, act_dims, n, keys, kind, check=True, dtype=np.float32):
         if missing:
             raise ValueError(f"{name}[{i}] must be a dict with keys {list(keys)} for kind {kind!r}; "
                              f"missing {missing}")
-    return {k: _side_by_side(f"{name}[.][{k!r}]", [p[k] for p in psi], act_dims, n, check, dtype) for k in keys}
+    return {k: _per_agent(f"{name}[.][{k!r}]", [p[k] for p in psi], act_dims, n) for k in keys}
 
 
 def _drift_side_by_side(old, columns, new, kind, act_starts):
@@ -682,8 +698,9 @@ def _drift_side_by_side(old, columns, new, kind, act_starts):
     return per_agent.sum(axis=1) * (1.0 / n_agents)
 
 
-def _pack(field, width, obs_dims, act_dims, state_dim, kind, t):
-    """Transitions t (add's arguments, by name) checked and packed into float32 records (n, width)."""
+def _pack(field, obs_dims, act_dims, state_dim, kind, t):
+    """Transitions t (add's arguments, by name) checked and packed into float32 records
+    (n, record width)."""
     state = np.asarray(t["state"])
     n = {1: 1, 2: state.shape[0] if state.ndim == 2 else 0}.get(state.ndim, 0)
     if n < 1:
@@ -691,14 +708,18 @@ def _pack(field, width, obs_dims, act_dims, state_dim, kind, t):
     term = np.asarray(t["terminated"])
     if term.size != n or term.ndim > 1 or not ((term == 0) | (term == 1)).all():
         raise ValueError(f"terminated must be {n} booleans (0/1); got {term!r:.80}")
-    row = np.empty((n, width), np.float32)
-    for name, size in (("state", state_dim), ("next_state", state_dim), ("rew", len(obs_dims))):
-        row[:, field[name]] = _rows(name, t[name], size, n)
-    row[:, field["terminated"]] = term.reshape(n, 1)
-    for name, dims in (("obs", obs_dims), ("next_obs", obs_dims), ("act", act_dims)):
-        row[:, field[name]] = _side_by_side(name, t[name], dims, n)
-    for key, x in _snapshot("psi", t["psi"], act_dims, n, POLICY_KINDS[kind][0], kind).items():
-        row[:, field[key]] = x
+    parts = {name: [_rows(name, t[name], size, n)]
+             for name, size in (("state", state_dim), ("next_state", state_dim), ("rew", len(obs_dims)))}
+    parts["terminated"] = [term.reshape(n, 1)]
+    parts.update({name: _per_agent(name, t[name], dims, n)
+                  for name, dims in (("obs", obs_dims), ("next_obs", obs_dims), ("act", act_dims))})
+    parts.update(_snapshot("psi", t["psi"], act_dims, n, POLICY_KINDS[kind][0], kind))
+    # one copy in the record's field order, then one pass over the packed rows (values beyond
+    # float32's range are inf here too); only a bad batch pays for finding the field to name
+    row = np.concatenate([x for name in field for x in parts[name]], axis=1, dtype=np.float32)
+    if not np.isfinite(row).all():
+        bad = next(name for name, cols in field.items() if not np.isfinite(row[:, cols]).all())
+        raise ValueError(f"{'psi[.][' + repr(bad) + ']' if bad in POLICY_KINDS[kind][0] else bad} contains NaN or inf")
     return row
 
 
@@ -830,7 +851,7 @@ class ReplayBuffer:
         Everything is checked before anything is written. New rows get drift 0 and the running
         maximum priority. Returns the (n,) row indices written.
         """
-        row = _pack(self._field, self.record.shape[1], self.obs_dims, self.act_dims, self.state_dim, self.kind,
+        row = _pack(self._field, self.obs_dims, self.act_dims, self.state_dim, self.kind,
                     dict(obs=obs, act=act, rew=rew, next_obs=next_obs, state=state, next_state=next_state,
                          terminated=terminated, psi=psi))
         n = len(row)
@@ -842,7 +863,7 @@ class ReplayBuffer:
             self._far_count -= self.far[rows].sum(axis=0)
             self.far[rows] = False
         self.drift[rows] = 0.0
-        self.measured.added(rows, self.size)
+        self.measured.added(rows, min(self.size + n, self.capacity))
         self.index.set(rows, np.full(n, self.max_priority if self.prioritized else 1.0))
         self.drift_at[rows] = self.n_updates
         self.added_at[rows] = self.n_added + np.arange(n)
@@ -868,8 +889,8 @@ class ReplayBuffer:
                                  "it contains NaN, inf or a negative value")
         drift = None
         if psi_new is not None:
-            new = _snapshot("psi_new", psi_new, self.act_dims, len(idx), POLICY_KINDS[self.kind][1], self.kind,
-                            check=False, dtype=np.float64)
+            new = {k: np.concatenate(parts, axis=1, dtype=np.float64) for k, parts in
+                   _snapshot("psi_new", psi_new, self.act_dims, len(idx), POLICY_KINDS[self.kind][1], self.kind).items()}
             with np.errstate(invalid="ignore", over="ignore"):  # bad input is reported just below
                 drift = self._drift(idx, new).astype(np.float32)
             # NaN or inf anywhere in psi_new makes its rows' drift NaN or inf: one check on (B,), not
@@ -1124,7 +1145,7 @@ class ReplayBuffer:
             for name in ("record", "drift", "added_at", "drift_at"):
                 getattr(buf, name)[:n] = f[name]
             buf.measured.flags[:n] = f["measured"]
-            buf.measured.unmeasured = n - int(buf.measured.flags[:n].sum())
+            buf.measured.count, buf.measured.size = int(buf.measured.flags[:n].sum()), n
             buf.index.restore(f, n)
             if buf.far is not None:
                 buf.far[:n], buf._far_count[:] = f["far"], f["far_count"]

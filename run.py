@@ -501,9 +501,9 @@ class Run:
             buf.set_far(batch.idx, out["far"])
         if buf.windowed:  # only pc and pcper read the cached drift of rows they did not just replay
             buf.refresh_drift(learner.snapshots, joint=True)  # every agent in one stacked pass
-        # matd3: no actor loss on a critic-only step, and no entropy coefficient
-        actor_loss = None if out["actor_loss"] is None else np.mean(out["actor_loss"])
-        self.losses.append((np.mean(out["critic_loss"]), actor_loss, out.get("alpha")))
+        # per-agent lists, averaged when a row is logged; matd3: no actor loss on a critic-only step,
+        # and no entropy coefficient
+        self.losses.append((out["critic_loss"], out["actor_loss"], out.get("alpha")))
         if self.args.replay == "is":
             self.diagnostics.append([np.mean(out[k]) for k in ("is_weight_mean", "is_weight_max", "is_ess")])
 
@@ -571,9 +571,11 @@ def window_fidelity(cached, fresh, zeta_eff):
     """Definition 1 on a replayed batch: the fraction of rows whose drift against the policy now,
     fresh (B,), is above the radius zeta_eff they were sampled under, and the median of
     cached / fresh drift over the rows with fresh drift > 0 (nan without any)."""
-    violation = float(np.mean(fresh > zeta_eff))
+    violation = np.count_nonzero(fresh > zeta_eff) / len(fresh)
     moved = fresh > 0
-    lag = float(np.median(cached[moved] / fresh[moved])) if moved.any() else float("nan")
+    ratio = np.sort(cached[moved] / fresh[moved])  # one sort: np.median costs several times more on a batch
+    k = len(ratio)
+    lag = (float(ratio[(k - 1) // 2]) + float(ratio[k // 2])) / 2 if k else float("nan")
     return violation, lag
 
 

@@ -740,6 +740,10 @@ class BufferMachine(RuleBasedStateMachine):
     def add(self, n):
         self.buf.add(**transitions(n, (3,), (1,), 2, rng=self.rng, kind="deterministic"))
 
+    @rule()
+    def add_one(self):  # a single row takes the index's scalar path
+        self.add(1)
+
     @precondition(lambda self: self.buf.size > 0)
     @rule(k=st.integers(1, 40), scale=st.sampled_from([0.0, 1e-3, 0.05, 1.0, 30.0]))
     def update(self, k, scale):
@@ -790,6 +794,7 @@ class BufferMachine(RuleBasedStateMachine):
             e = buf.index._empty  # the unstored rows' bucket is never in a window: its minimum is not read
             np.testing.assert_array_equal(buf.index._block_min[:e], block_min[:e])
             np.testing.assert_array_equal(buf.index._bucket_min[:e], block_min[:e].min(axis=1))
+        assert buf.measured.unmeasured == n - buf.measured.flags[:n].sum() and not buf.measured.flags[n:].any()
         if buf.windowed and n:
             s = buf.stats()
             assert s["window_size"] == consistency_window(drift, s["zeta_eff"]).sum()
@@ -824,6 +829,10 @@ class FlatAgainstLadder(RuleBasedStateMachine):
         for buf in self.bufs:
             rows = buf.add(**data)
             buf.update(rows, psi_new=moved)
+
+    @rule(scale=st.sampled_from([0.0, 1e-3, 3.0]))
+    def add_one(self, scale):  # one row: the ladder index's scalar path, for the add and the update
+        self.add(1, scale)
 
     @precondition(lambda self: self.bufs[0].size > 0)
     @rule(k=st.integers(1, 40), scale=st.sampled_from([0.0, 1e-3, 0.05, 1.0, 30.0]))
@@ -897,6 +906,21 @@ def test_lower_clamp_looks_past_placeholder_drift():
         buf.update_radius()
     assert buf.zeta >= 1.0 and buf.zeta == buf.ladder.zeta(buf.ladder.rung_at_least(1.0))
     assert buf.measured.unmeasured == 50
+
+
+def test_placeholder_count_follows_overwrites_and_measures():
+    # an independent model: the set of stored rows whose drift has been measured
+    rng = np.random.default_rng(3)
+    buf = ReplayBuffer([3], [1], 2, 40, kind="deterministic", strategy="pcper", seed=0)
+    measured = set()
+    for step in range(30):
+        n = int(rng.integers(1, 15))
+        rows = buf.add(**transitions(n, (3,), (1,), 2, rng=rng, kind="deterministic"))
+        measured -= set(rows.tolist())
+        idx = np.unique(rng.integers(0, buf.size, int(rng.integers(1, 10))))
+        buf.update(idx, psi_new=[dict(mu=np.zeros((len(idx), 1)))])
+        measured |= set(idx.tolist())
+        assert buf.measured.unmeasured == buf.size - len(measured), step
 
 
 def test_lower_clamp_stops_where_the_window_still_holds_min_window_rows():

@@ -182,6 +182,22 @@ def test_strict_window_drops_exactly_the_rows_whose_fresh_drift_leaves_the_windo
     assert not np.array_equal(cached[batch.idx], buf.drift[batch.idx])
 
 
+@pytest.mark.parametrize("seed", range(20))
+def test_window_fidelity_is_the_violation_rate_and_the_median_lag(seed):
+    rng = np.random.default_rng(seed)
+    b = int(rng.integers(1, 12))
+    fresh = np.where(rng.random(b) < 0.3, 0.0, rng.random(b)).astype(np.float32)
+    cached = rng.random(b).astype(np.float32)
+    zeta = float(rng.random())
+    violation, lag = run.window_fidelity(cached, fresh, zeta)
+    assert violation == sum(f > zeta for f in fresh) / b
+    ratios = sorted(float(c / f) for c, f in zip(cached, fresh) if f > 0)
+    if ratios:  # the median of an even count is the mean of the middle two
+        assert lag == pytest.approx(float(np.median(ratios)))
+    else:
+        assert np.isnan(lag)
+
+
 @pytest.mark.parametrize("replay, refreshes", [("uniform", False), ("per", False), ("is", False),
                                                ("refer", False), ("pc", True), ("pcper", True)])
 def test_drift_is_refreshed_only_where_the_window_reads_it(tmp_path, monkeypatch, replay, refreshes):
