@@ -44,6 +44,7 @@ Safeguards beyond Algorithm 1 (each can be switched off; the README's "Departure
 
 import bisect
 import inspect
+import itertools
 import json
 import math
 import os
@@ -452,10 +453,13 @@ class LadderIndex:
             return int(self._count[:level + 1].sum())
         return int(np.count_nonzero(consistency_window(self.drift[:n], self.ladder.zeta(rung))))
 
+    # The bucket counts are a few dozen numbers: read as Python lists, they cost less than array calls.
+
     def held(self, n, measured):
-        held = np.flatnonzero(self._count[:self._n_buckets])
+        counts = self._count[:self._n_buckets].tolist()
+        held = [b for b, c in enumerate(counts) if c]
         # placeholders (drift 0, never measured) sit in bucket 0: skip it if they are all it holds
-        only_placeholders = 0 < measured.unmeasured == self._count[0] and len(held) > 1
+        only_placeholders = 0 < measured.unmeasured == counts[0] and len(held) > 1
         low = int(held[1 if only_placeholders else 0]) - self.ladder.R
         high = (int(held[-1]) - self.ladder.R if held[-1] < len(self.ladder.zetas)
                 else self.ladder.rung_at_least(float(self.drift[:n].max())))
@@ -464,10 +468,10 @@ class LadderIndex:
     def rung_holding(self, m, rung, n):
         i, zetas = self._level(rung), self.ladder.zetas
         if 0 <= i < len(zetas):
-            held = np.cumsum(self._count[:len(zetas)])  # rows in the window at each rung
+            held = list(itertools.accumulate(self._count[:len(zetas)].tolist()))  # rows in the window at each rung
             if held[i] >= m:
                 return rung
-            j = int(np.searchsorted(held, m))  # the first rung whose window holds m rows
+            j = bisect.bisect_left(held, m)  # the first rung whose window holds m rows
             if j < len(zetas):
                 return j - self.ladder.R
         drift = self.drift[:n]  # off the table: count exactly
