@@ -720,7 +720,10 @@ def _pack(field, obs_dims, act_dims, state_dim, kind, t):
     parts.update(_snapshot("psi", t["psi"], act_dims, n, POLICY_KINDS[kind][0], kind))
     # one copy in the record's field order, then one pass over the packed rows (values beyond
     # float32's range are inf here too); only a bad batch pays for finding the field to name
-    row = np.concatenate([x for name in field for x in parts[name]], axis=1, dtype=np.float32)
+    try:
+        row = np.concatenate([x for name in field for x in parts[name]], axis=1, dtype=np.float32)
+    except (TypeError, ValueError) as e:  # a field of strings or objects
+        raise ValueError(f"every field of a transition must be numeric: {e}") from None
     if not np.isfinite(row).all():
         bad = next(name for name, cols in field.items() if not np.isfinite(row[:, cols]).all())
         raise ValueError(f"{'psi[.][' + repr(bad) + ']' if bad in POLICY_KINDS[kind][0] else bad} contains NaN or inf")

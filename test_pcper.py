@@ -652,6 +652,7 @@ def test_agent_count_mismatch_in_sizes():
     ("state", lambda d: d["state"][:, :, None], "state must have shape"),
     ("next_state", lambda d: np.full_like(d["next_state"], np.inf), "next_state contains NaN or inf"),
     ("terminated", lambda d: np.full(6, 0.5), "terminated"),
+    ("rew", lambda d: d["rew"].astype(str), "must be numeric"),
     ("psi", lambda d: [dict(mean=d["psi"][0]["mean"], log_std=d["psi"][0]["log_std"]), d["psi"][1]], "missing"),
     ("psi", lambda d: [dict(d["psi"][0], u=d["psi"][0]["u"] * np.nan), d["psi"][1]], "psi.*contains NaN"),
 ])
