@@ -589,8 +589,75 @@ def write_report(runs_dir, out, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
     return out
 
 
+# --- the measurement's own noise: python run.py report noise EVAL.json ... --seeds-from RUNS_DIR ----
+
+def block_means(returns, block):
+    """returns: (n,) episode returns -> (n // block,) means of disjoint consecutive blocks."""
+    k = len(returns) // block
+    return np.asarray(returns[:k * block]).reshape(k, block).mean(axis=1)
+
+
+def pooled_seed_sd(table):
+    """The seed-to-seed SD of final returns, pooled over every cell of {replay: {seed: ...}} with at
+    least two seeds (each cell's variance about its own mean), and its degrees of freedom."""
+    spreads = [(len(x) - 1, x.var(ddof=1)) for x in (finals(c) for c in table.values()) if len(x) > 1]
+    dof = sum(d for d, _ in spreads)
+    return (float(np.sqrt(sum(d * v for d, v in spreads) / dof)) if dof else float("nan")), dof
+
+
+def noise_markdown(evaluations, runs_dir, block=10):
+    """A table of each evaluation's noise (from `python run.py evaluate --out`) beside the seed SD of
+    the final returns of the runs in runs_dir, for the evaluation's task and aggregation."""
+    table, _, _ = cells(load_runs(runs_dir))
+    lines = [f"Evaluation noise against the seed-to-seed SD of final returns in `{runs_dir}`.", "",
+             f"| run | step | episodes | eval seed | mean | per-episode std | s.e. of a {block}-episode mean | "
+             f"std of disjoint {block}-episode means | seed SD (pooled, dof) | share of seed variance |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for e in evaluations:
+        aggregation = AGGREGATION[e["env"]]
+        r = e[aggregation]
+        budgets = {b: c for (env, b), c in table.items() if env == e["env"]}
+        sd, dof = pooled_seed_sd(budgets[max(budgets)]) if budgets else (float("nan"), 0)
+        blocks = block_means(np.array(r["returns"]), block)
+        se = r["std"] / np.sqrt(block)
+        lines.append(f"| `{os.path.basename(e['run_dir'].rstrip('/'))}` | {e['step']} | {e['episodes']} | {e['seed']} | "
+                     f"{r['mean']:.2f} | {r['std']:.2f} | {se:.2f} | {blocks.std(ddof=1):.2f} ({len(blocks)} blocks, "
+                     f"{blocks.min():.1f} to {blocks.max():.1f}) | {sd:.2f} ({dof}) | {se ** 2 / sd ** 2:.2f} |")
+    lines += ["", f"Returns are the {', '.join(sorted({AGGREGATION[e['env']] for e in evaluations}))} over agents. "
+              "The share is the variance of one block mean over the pooled seed variance of final returns."]
+    return "\n".join(lines) + "\n"
+
+
+def noise_main(argv):
+    p = argparse.ArgumentParser(prog="run.py report noise",
+                                description="How noisy an evaluation is, against the seed-to-seed SD of a study.")
+    p.error = lambda message: p.exit(2, f"{p.prog}: error: {message}\n")
+    p.add_argument("evaluations", nargs="+", metavar="EVAL.json", help="files from python run.py evaluate --out")
+    p.add_argument("--seeds-from", required=True, metavar="RUNS_DIR", help="the study whose seed SD to compare with")
+    p.add_argument("--block", type=int, default=10, help="episodes in one evaluation of the study (default: 10)")
+    p.add_argument("--out", required=True, metavar="FILE.md", help="a new file for the table")
+    a = p.parse_args(argv)
+    if os.path.exists(a.out):
+        p.error(f"--out {a.out} exists already; name a new file")
+    if not os.path.isdir(a.seeds_from):
+        p.error(f"--seeds-from {a.seeds_from}: not a folder")
+    if a.block < 2:
+        p.error(f"--block must be >= 2; got {a.block}")
+    try:
+        evaluations = [json.load(open(path)) for path in a.evaluations]
+    except (OSError, ValueError) as e:
+        p.error(f"EVAL.json cannot be read ({type(e).__name__}: {e})")
+    text = noise_markdown(evaluations, a.seeds_from, a.block)
+    with open(a.out, "w") as f:
+        f.write(text)
+    print(text, end="")
+    return a.out
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["noise"]:
+        return noise_main(argv[1:])
     p = argparse.ArgumentParser(prog="run.py report", description=__doc__.split("\n")[0])
     p.error = lambda message: p.exit(2, f"{p.prog}: error: {message}\n")  # one line, no usage dump
     p.add_argument("runs_dir", help="a folder of run folders (searched recursively)")

@@ -28,6 +28,7 @@ import warnings
 
 import numpy as np
 import torch
+from scipy import stats as scipy_stats
 
 import report
 from envs import OPTION_RANGES, TASKS, make_env
@@ -42,6 +43,11 @@ LATER_SETTINGS = dict(algo="masac", drift="gaussian", explore_std=0.1, target_st
                       policy_delay=2)
 # what --resume may be given: how far and how the run goes on, never what it is (config.json holds that)
 RESUME_FLAGS = ("--steps", "--stop-at", "--checkpoint-minutes", "--no-progress")
+# (--eval-every, --eval-episodes) per task: a run's final return (its evaluations in the last 10 % of
+# the steps) then has a standard error of at most a third of the seed-to-seed SD where that was
+# measured (spread, hopper: results/README.md); the other tasks keep 10 episodes every 5000 steps
+EVALUATION = {"spread": (1000, 100), "multiwalker": (5000, 10), "halfcheetah": (5000, 10), "hopper": (5000, 10),
+              "pusher": (5000, 10)}
 BUDGETS = {"spread": 400_000, "multiwalker": 300_000, "halfcheetah": 400_000, "hopper": 400_000, "pusher": 300_000}
 
 
@@ -145,8 +151,11 @@ def build_parser():
     a("--workers", type=positive(int), default=1, help="grid runs in parallel, each a process with --threads threads")
     a("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
       help="run the grid's runs as tasks on a Ray cluster at ADDRESS (no address: start a local Ray instance)")
-    a("--eval-every", type=positive(int), default=5000, help="evaluate the deterministic policy every this many steps")
-    a("--eval-episodes", type=positive(int), default=10, help="episodes per evaluation")
+    a("--eval-every", type=positive(int), default=None,
+      help="evaluate the deterministic policy every this many steps (default: per task, "
+           f"{', '.join(f'{k} {v[0]}' for k, v in EVALUATION.items())})")
+    a("--eval-episodes", type=positive(int), default=None,
+      help=f"episodes per evaluation (default: per task, {', '.join(f'{k} {v[1]}' for k, v in EVALUATION.items())})")
     a("--log-every", type=positive(int), default=1000, help="steps between progress.csv rows")
     a("--checkpoint-every", type=positive(int), default=50_000, help="steps between checkpoints")
     a("--checkpoint-minutes", type=positive(float), default=10.0,
@@ -247,6 +256,9 @@ def check_args(parser, args):
                      "the first update would sample more rows than are stored")
     if args.steps is None:
         args.steps = BUDGETS[args.env]
+    every, episodes = EVALUATION[args.env]
+    args.eval_every = every if args.eval_every is None else args.eval_every
+    args.eval_episodes = episodes if args.eval_episodes is None else args.eval_episodes
     if args.steps <= args.learning_starts:
         parser.error(f"--steps {args.steps} is not above --learning-starts {args.learning_starts}: "
                      "the run would never train")
@@ -462,9 +474,11 @@ class Run:
             if self.step > args.learning_starts:
                 self.learn()
             # --- evaluate the deterministic policy, log, checkpoint
-            if self.step % args.eval_every == 0 or self.step == args.steps:
+            # a row follows every evaluation too, so that none is overwritten before it is logged
+            evaluated = self.step % args.eval_every == 0 or self.step == args.steps
+            if evaluated:
                 self.last_eval = (self.step, *evaluate(learner, self.eval_env, args.seed, args.eval_episodes))
-            if self.step % args.log_every == 0 or self.step == args.steps:
+            if evaluated or self.step % args.log_every == 0:
                 elapsed = time.perf_counter() - clock
                 self.log_row(elapsed, self.step - clock_step)
                 clock, clock_step = time.perf_counter(), self.step
@@ -908,12 +922,70 @@ def random_play(argv):
     return path
 
 
+def evaluate_run(argv):
+    """Evaluate the deterministic policy of a run's checkpoint on --episodes evaluation episodes, as
+    training-time evaluation does; the run folder is only read."""
+    p = Parser(prog="run.py evaluate", description=" ".join(evaluate_run.__doc__.split()),
+               formatter_class=HelpFormatter)
+    p.add_argument("run_dir", metavar="RUN_DIR", help="a run folder (config.json and checkpoint.pt)")
+    p.add_argument("--episodes", type=positive(int), default=100, help="evaluation episodes")
+    p.add_argument("--seed", type=non_negative_int, default=None,
+                   help="the evaluation episodes' seed (default: the run's, i.e. the episodes it was evaluated on)")
+    p.add_argument("--out", default=None, metavar="FILE.json", help="also write the figures to this new file")
+    a = p.parse_args(argv)
+    config_path, checkpoint = (os.path.join(a.run_dir, name) for name in ("config.json", "checkpoint.pt"))
+    if not os.path.isfile(config_path):
+        p.error(f"RUN_DIR {a.run_dir}: needs config.json there (a run folder)")
+    if not os.path.isfile(checkpoint):
+        p.error(f"RUN_DIR {a.run_dir}: has no checkpoint.pt to evaluate (checkpoints are not committed with results)")
+    if a.out is not None and os.path.exists(a.out):
+        p.error(f"--out {a.out} exists already; name a new file")
+    if a.out is not None and os.path.abspath(a.out).startswith(os.path.abspath(a.run_dir) + os.sep):
+        p.error(f"--out {a.out} is inside RUN_DIR, which evaluate does not change; name a file elsewhere")
+    try:
+        config = read_config(config_path)
+        args = argparse.Namespace(**{**config, "env_option": [tuple(o) for o in config["env_option"]], "device": "cpu"})
+        state = torch.load(checkpoint, weights_only=False, map_location="cpu")
+        env = task_env(args)
+        policy = learner(args, env)
+        policy.load_checkpoint(state["learner"])
+    except Exception as e:  # a foreign config.json or a damaged checkpoint fails in many ways
+        p.error(f"RUN_DIR {a.run_dir}: cannot load its policy ({first_line(e)})")
+    torch.set_num_threads(1)
+    seed = config["seed"] if a.seed is None else a.seed
+    per_agent = episode_returns(lambda obs: policy.act(obs, deterministic=True)[0], env, seed, a.episodes)
+    result = dict(run_dir=a.run_dir, step=int(state["step"]), env=config["env"], episodes=a.episodes, seed=seed,
+                  command=f"python run.py evaluate {a.run_dir} --episodes {a.episodes} --seed {seed}")
+    for aggregation, returns in (("mean", per_agent.mean(1)), ("sum", per_agent.sum(1))):
+        result[aggregation] = episode_summary(returns)
+    m = result["mean"]
+    print(f"{a.run_dir} at step {result['step']}, {a.episodes} episodes (seed {seed}): return per agent "
+          f"{m['mean']:.3f}, per-episode std {m['std']:.3f}, 95 % interval [{m['low']:.3f}, {m['high']:.3f}]; "
+          f"summed over agents {result['sum']['mean']:.3f}")
+    if a.out is not None:
+        os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+        write_json(a.out, result)
+        print(f"written to {a.out}", file=sys.stderr)
+    return result
+
+
+def episode_summary(returns):
+    """returns: (n,) episode returns -> their mean, per-episode std (ddof 1, 0 for one episode), the
+    mean's 95 % t interval, and the returns themselves."""
+    n, mean = len(returns), float(returns.mean())
+    std = float(returns.std(ddof=1)) if n > 1 else 0.0
+    half = float(scipy_stats.t.ppf(0.975, n - 1)) * std / math.sqrt(n) if n > 1 else float("nan")
+    return dict(mean=mean, std=std, low=mean - half, high=mean + half, returns=[float(r) for r in returns])
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["report"]:
         return report.main(argv[1:])
     if argv[:1] == ["random"]:
         return random_play(argv[1:])
+    if argv[:1] == ["evaluate"]:
+        return evaluate_run(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     if not args.resume and (len(args.replay) > 1 or args.seeds is not None):

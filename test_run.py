@@ -409,3 +409,59 @@ def test_sigterm_to_a_grid_stops_every_worker_with_a_checkpoint(tmp_path):
     folders = list(tmp_path.glob("spread__*"))
     assert len(folders) == 2  # the third run never started
     assert all(0 < run.checkpoint_step(str(f)) < 100000 for f in folders)
+
+
+# --- python run.py evaluate ---------------------------------------------------------------------
+
+def test_evaluate_replays_the_training_time_evaluation_and_changes_nothing(tmp_path, capsys, finished):
+    before = {p.name: open(p.path, "rb").read() for p in os.scandir(finished)}
+    out = tmp_path / "eval.json"
+    result = run.main(["evaluate", finished, "--episodes", "1", "--out", str(out)])
+    last = rows(finished)[-1]  # the run's own evaluation at its last step: TINY's one episode
+    assert result["step"] == 120 and result["mean"]["mean"] == pytest.approx(float(last["eval_return_mean"]), abs=1e-4)
+    assert result["sum"]["mean"] == pytest.approx(float(last["eval_return_sum"]), abs=1e-3)
+    assert json.loads(out.read_text())["mean"]["returns"] == result["mean"]["returns"]
+    assert {p.name: open(p.path, "rb").read() for p in os.scandir(finished)} == before
+
+
+def test_evaluate_interval_is_the_t_interval_of_the_episode_returns(finished):
+    result = run.main(["evaluate", finished, "--episodes", "4", "--seed", "3"])["mean"]
+    x = np.array(result["returns"])
+    half = 3.182446305284263 * x.std(ddof=1) / 2  # t(0.975, 3 df) s / sqrt(4)
+    assert result["std"] == pytest.approx(x.std(ddof=1)) and len(set(x)) > 1
+    assert (result["low"], result["high"]) == pytest.approx((x.mean() - half, x.mean() + half))
+
+
+def test_evaluate_bad_input_is_one_line(tmp_path, capsys, finished):
+    import shutil
+    assert "needs config.json there" in fails(capsys, ["evaluate", str(tmp_path)])
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    shutil.copy(os.path.join(finished, "config.json"), bare)
+    assert "has no checkpoint.pt" in fails(capsys, ["evaluate", str(bare)])
+    assert "--episodes: must be > 0; got 0" in fails(capsys, ["evaluate", finished, "--episodes", "0"])
+    (tmp_path / "taken.json").write_text("{}")
+    assert "exists already" in fails(capsys, ["evaluate", finished, "--out", str(tmp_path / "taken.json")])
+    assert "is inside RUN_DIR" in fails(capsys, ["evaluate", finished, "--out", os.path.join(finished, "e.json")])
+
+
+def test_every_evaluation_reaches_progress_csv(tmp_path):
+    run_dir = train(tmp_path, "--steps", "130", "--eval-every", "30", "--log-every", "50")
+    log = rows(run_dir)
+    assert sorted({int(r["eval_step"]) for r in log}) == [30, 60, 90, 120, 130]
+    assert [int(r["step"]) for r in log] == [30, 50, 60, 90, 100, 120, 130]
+
+
+def checked(*flags):
+    args = run.build_parser().parse_args(list(flags))
+    args.replay = args.replay[0]
+    run.check_args(run.build_parser(), args)
+    return args
+
+
+def test_evaluation_defaults_are_per_task():
+    for env, (every, episodes) in run.EVALUATION.items():
+        args = checked("--env", env)
+        assert (args.eval_every, args.eval_episodes) == (every, episodes)
+    args = checked("--eval-every", "7", "--eval-episodes", "3")
+    assert (args.eval_every, args.eval_episodes) == (7, 3)
