@@ -76,6 +76,7 @@ CONTROLLERS = ("paper", "quantile", "consistency")
 CONSISTENCY_TARGET = 1.0
 
 FAN = 32  # rows per block, and children per node of the ladder index's hierarchy
+MAX_RUNGS = 1023  # the ladder's size limit: the ladder index keeps a sum per block and rung
 TOP = 1024  # the hierarchy stops once a level has at most this many nodes (one cumsum draws there)
 _TINY, _HUGE = float(np.finfo(np.float32).tiny), float(np.finfo(np.float32).max)  # priorities are float32
 
@@ -135,7 +136,8 @@ def policy_drift(psi_old, psi_new, kind):
 
 
 def adapt_radius(zeta, median_drift, zeta_target, kappa):
-    """The PPO-style controller: zeta * kappa if median > 1.5 target, / kappa if < 0.5 target."""
+    """The PPO-style controller: zeta * kappa if median > 1.5 target, / kappa if < 0.5 target
+    (unchanged for a nan median: no drift measured yet)."""
     if median_drift > 1.5 * zeta_target:
         return zeta * kappa
     if median_drift < 0.5 * zeta_target:
@@ -143,15 +145,20 @@ def adapt_radius(zeta, median_drift, zeta_target, kappa):
     return zeta
 
 
-def median_drift(drift, median_rows, rng):
+def median_drift(drift, median_rows, rng, measured=None):
     """C-bar_t, the median of the cached drift (n,): over every row while n <= median_rows, else over
     a systematic random subset, every stride-th row from a random offset, an odd number close to
     median_rows. Each row is equally likely to be in it, it spans all ages evenly, and it costs a
-    strided read instead of median_rows random gathers."""
+    strided read instead of median_rows random gathers. measured: None or (n,) bool, the rows whose
+    drift has been computed; the others hold a placeholder and are left out (nan if none is left)."""
     if len(drift) <= median_rows:
-        return float(np.median(drift))
+        sub = drift if measured is None else drift[measured]
+        return float(np.median(sub)) if len(sub) else float("nan")
     stride = len(drift) // median_rows
-    sub = drift[int(rng.integers(stride))::stride]
+    start = int(rng.integers(stride))
+    sub = drift[start::stride] if measured is None else drift[start::stride][measured[start::stride]]
+    if not len(sub):
+        return float("nan")
     # an odd count, so the median is one row's drift; copied, so the strided read is made once and
     # the partition runs on contiguous memory
     sub = np.array(sub[:len(sub) - 1 + len(sub) % 2])
@@ -174,7 +181,8 @@ def quantile_radius(drift, window_frac, zetas):
     """The quantile controller (a departure): the smallest radius in zetas (ascending) whose window
     holds at least window_frac of the rows: drift (n,) -> float (the largest radius if none does)."""
     need = math.ceil(window_frac * len(drift))
-    held = np.searchsorted(np.sort(drift), zetas, side="right")  # rows with drift <= each radius
+    # rows with drift <= each radius (a row on a radius is inside, as in consistency_window)
+    held = np.searchsorted(np.sort(np.asarray(drift, np.float64)), zetas, side="right")
     return float(zetas[min(int(np.searchsorted(held, need)), len(zetas) - 1)])
 
 
@@ -210,16 +218,21 @@ class Ladder:
     Algorithm 1's controller moves steps rungs at a time (a factor kappa); steps > 1 gives the
     quantile controller a finer ladder.
 
-    Rungs -R..R are tabulated in `zetas`: zeta_0 1e-8 .. zeta_0 1e8 while that takes at most 60
-    rungs a side, else kappa^(+-60 / steps) (kappa = 1.1, steps 1: about x304 either way). A row's
-    bucket is the index of the lowest tabulated radius at or above its drift. `top`
+    Rungs -R..R are tabulated in `zetas`, R = ceil(steps 8 ln 10 / ln kappa): at least zeta_0 1e-8 ..
+    zeta_0 1e8 for every kappa > 1 and steps; settings that would need more than MAX_RUNGS rungs
+    (kappa very near 1 with many steps) are refused. A row's bucket is the index of the lowest
+    tabulated radius at or above its drift. `top`
     is the largest radius as float32: the buffer caches no drift above it, so the top rung's window
     holds every row and the sampler never leaves the table for a row that drifted far.
     """
 
     def __init__(self, zeta_0, kappa, steps=1):
         self.zeta_0, self.kappa, self.steps = zeta_0, kappa, steps
-        self.R = min(60, math.ceil(steps * 8 * math.log(10) / math.log(kappa)))  # buckets fit int8
+        self.R = math.ceil(steps * 8 * math.log(10) / math.log(kappa))
+        if 2 * self.R + 1 > MAX_RUNGS:
+            raise ValueError(f"kappa={kappa} with ladder_steps={steps} needs {2 * self.R + 1} rungs to span "
+                             f"zeta_0 1e-8 .. zeta_0 1e8; at most {MAX_RUNGS} are kept: use a larger kappa "
+                             "or fewer ladder_steps")
         self.zetas = zeta_0 * kappa ** (np.arange(-self.R, self.R + 1, dtype=np.float64) / steps)
         top = np.float32(self.zetas[-1])
         self.top = top if top <= self.zetas[-1] else np.nextafter(top, np.float32(0))
@@ -243,8 +256,8 @@ class Ladder:
         return k
 
     def bucket(self, drift):
-        """drift (m,) -> bucket (m,) int8."""
-        return np.searchsorted(self.zetas, drift).astype(np.int8)
+        """drift (m,) -> bucket (m,) int16."""
+        return np.searchsorted(self.zetas, drift).astype(np.int16)
 
 
 class Measured:
@@ -280,6 +293,7 @@ class Measured:
 #   held(n, measured)            the lowest and highest rungs of the stored rows' buckets, the lowest
 #                                among rows whose drift has been measured (see Measured)
 #   rung_holding(m, rung, n)     the rung the window is widened to so that it holds m rows
+#   quantile_rung(frac, n)       the quantile controller's rung: the lowest whose window holds frac of n
 #   sample(rung, n, B, rng)      B i.i.d. rows, P = p / sum of p over the window
 #   probabilities(rung, n)       that P per row (n,)
 #   min_priority(rung, n)        the window's smallest priority (for PER weights)
@@ -314,6 +328,9 @@ class FlatIndex:
         if self.count(rung, n) >= m:
             return rung
         return max(rung, self.ladder.rung_at_least(float(np.partition(self.drift[:n], m - 1)[m - 1])))
+
+    def quantile_rung(self, window_frac, n):
+        return self.ladder.rung_at_least(quantile_radius(self.drift[:n], window_frac, self.ladder.zetas))
 
     def sample(self, rung, n, batch_size, rng):
         return sample_indices(self.priority[:n], self.window(rung, n), batch_size, rng)
@@ -365,7 +382,7 @@ class LadderIndex:
         n_blocks = -(-capacity // FAN)
         # float32 halves the memory a draw touches; the sums over blocks are kept in float64
         self.priority = np.zeros(n_blocks * FAN, np.float32)  # padded to whole blocks, zero mass
-        self.bucket = np.full(n_blocks * FAN, self._empty, np.int8)
+        self.bucket = np.full(n_blocks * FAN, self._empty, np.int16)
         self._count = np.zeros(self._n_buckets + 1, np.int64)
         self._count[self._empty] = capacity
         # window mass per node: level 0 per block, level l per FAN^l blocks, padded to whole parents
@@ -393,7 +410,7 @@ class LadderIndex:
         """Give unique rows (m,) the bucket of their drift and priority (m,), keeping every sum in step."""
         if len(rows) == 1:
             return self._set_one(int(rows[0]), float(np.float32(priority[0])))
-        bucket = self.ladder.bucket(self.drift[rows]) if self.ladder is not None else np.zeros(len(rows), np.int8)
+        bucket = self.ladder.bucket(self.drift[rows]) if self.ladder is not None else np.zeros(len(rows), np.int16)
         priority = priority.astype(np.float32)  # the sums add exactly the values stored
         old_bucket, old_p = self.bucket[rows], self.priority[rows].astype(np.float64)
         new_p, blocks = priority.astype(np.float64), rows // FAN
@@ -478,6 +495,9 @@ class LadderIndex:
         if np.count_nonzero(consistency_window(drift, self.ladder.zeta(rung))) >= m:
             return rung
         return max(rung, self.ladder.rung_at_least(float(np.partition(drift, m - 1)[m - 1])))
+
+    def quantile_rung(self, window_frac, n):
+        return self.rung_holding(math.ceil(window_frac * n), -self.ladder.R, n)
 
     def min_priority(self, rung, n):
         level = self._level(rung)
@@ -823,7 +843,7 @@ class ReplayBuffer:
         self.size = self.ptr = self.n_added = self.n_updates = 0
         self.max_priority = 1.0
         self.rung = 0  # zeta_t = zeta_0 kappa^rung
-        self._refresh_cursor, self._refresh_calls, self._aged_at = 0, 0, 0
+        self._refresh_cursor, self._refresh_calls, self._added_since_pass = 0, 0, 0
         self._batch_size = 1  # the last sample's, for the clamp
         self._last = dict(median_drift=float("nan"), rung_eff=0, clamped=False,
                           sample_age=float("nan"), sample_staleness=float("nan"))
@@ -875,6 +895,7 @@ class ReplayBuffer:
         self.drift_at[rows] = self.n_updates
         self.added_at[rows] = self.n_added + np.arange(n)
         self.n_added += n
+        self._added_since_pass += n
         self.ptr = (self.ptr + n) % self.capacity
         self.size = min(self.size + n, self.capacity)
         return rows
@@ -883,7 +904,8 @@ class ReplayBuffer:
         """After a learner update on the sampled rows idx (B,): set their TD priority from
         td_error (B,) >= 0, the joint |delta|, and their drift against psi_new, the current
         policy's snapshot of them (per-agent dicts of (B, A_i): mean and log_std, or mu).
-        Either may be None. Returns the fresh drift (B,) float32, or None without psi_new.
+        Either may be None. Returns the fresh drift (B,) float32 as cached (for pc and pcper capped at
+        the ladder's top radius, where the window holds every row), or None without psi_new.
         """
         idx = _check_idx(idx, self.size)
         if td_error is not None:
@@ -916,7 +938,9 @@ class ReplayBuffer:
         if drift is not None:
             # a row drawn twice gets the same drift (same snapshot, same policy); a windowed buffer
             # caches at most the ladder's top radius, so that the top rung's window holds every row
-            self.drift[idx] = np.minimum(drift, self.ladder.top) if self.windowed else drift
+            if self.windowed:
+                np.minimum(drift, self.ladder.top, out=drift)
+            self.drift[idx] = drift
             self.drift_at[idx] = self.n_updates
             if self.windowed:
                 self.measured.measure(rows)
@@ -1015,8 +1039,9 @@ class ReplayBuffer:
         """The distinct rows whose age (rows added since) passed 1, 2, 4, 8, ... since the last call,
         about log2(size) rows per row added: a row's drift is then measured at no less than half its
         age, so a new row's placeholder drift 0 lasts one pass, and a narrow window is no recency
-        filter. After a long gap (the warm-up), only the last refresh_every rows' worth of crossings."""
-        added, self._aged_at = min(self.n_added - self._aged_at, self.refresh_every), self.n_added
+        filter. Every row added since the last pass counts, however many an update adds (after the
+        warm-up, the first pass measures nearly all of it, once)."""
+        added, self._added_since_pass = min(self._added_since_pass, self.size), 0
         powers = 2 ** np.arange(int(math.log2(self.size)) + 1)
         ages = np.unique((powers[:, None] + np.arange(added)[None, :]).ravel())  # ages in [p, p + added)
         return (self.ptr - ages[ages <= self.size]) % self.capacity
@@ -1028,12 +1053,15 @@ class ReplayBuffer:
         consistency controller), then the clamp safeguard. Returns zeta_t."""
         if not self.size:
             return self.zeta
-        median = median_drift(self.drift[:self.size], self.median_rows, self.rng)
+        n = self.size
+        # placeholders (new rows' drift 0, never measured) would pull the median towards widening
+        median = median_drift(self.drift[:n], self.median_rows, self.rng,
+                              self.measured.flags[:n] if self.windowed and self.measured.unmeasured else None)
         self._last["median_drift"] = median
         if not self.windowed:
             return self.zeta
         if self.controller == "quantile":  # the lowest rung whose window holds window_frac of the rows
-            self.rung = self.index.rung_holding(math.ceil(self.window_frac * self.size), -self.ladder.R, self.size)
+            self.rung = self.index.quantile_rung(self.window_frac, self.size)
         else:  # zeta moves by one factor of kappa: ladder_steps rungs
             moved = (adapt_radius(self.zeta, median, self.zeta_target, self.kappa) if self.controller == "paper"
                      else consistency_radius(self.zeta, self._window_median(), self.zeta_target, self.kappa))
@@ -1051,12 +1079,16 @@ class ReplayBuffer:
         return self.zeta
 
     def _window_median(self):
-        """The median cached drift inside the window at zeta_t, over the controller's systematic
-        subset of rows (0 for an empty window: it widens)."""
+        """The median measured drift inside the window at zeta_t, over the controller's systematic
+        subset of rows (0 for a window without a measured row: it widens)."""
         n = self.size
         stride = max(1, n // self.median_rows)
-        sub = self.drift[int(self.rng.integers(stride)) if stride > 1 else 0:n:stride]
-        inside = sub[consistency_window(sub, self.zeta)]
+        start = int(self.rng.integers(stride)) if stride > 1 else 0
+        sub = self.drift[start:n:stride]
+        inside = consistency_window(sub, self.zeta)
+        if self.measured.unmeasured:
+            inside &= self.measured.flags[start:n:stride]
+        inside = sub[inside]
         return float(np.median(inside)) if len(inside) else 0.0
 
     # --- sampling -------------------------------------------------------------------------------
@@ -1117,7 +1149,7 @@ class ReplayBuffer:
         return out
 
     _SCALARS = ("size", "ptr", "n_added", "n_updates", "max_priority", "rung", "_refresh_cursor", "_refresh_calls",
-                "_aged_at", "_batch_size")
+                "_added_since_pass", "_batch_size")
 
     def save(self, path):
         """Write the whole state to one .npz, atomically: a crash mid-write leaves the old file."""

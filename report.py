@@ -42,6 +42,8 @@ BINDING = 0.6  # a window that holds less of the buffer binds; tradeoff.png need
 FINAL_FRACTION = 0.1  # the final return: the evaluations in the last 10 % of a run's steps
 LEVEL = 0.95
 RESAMPLES = 4000
+MIN_SEEDS = 5  # fewer seeds a side: means only, no interval or test
+MIN_IQM_SEEDS = 4  # trim_mean(x, 0.25) trims nothing below 4 seeds: the "IQM" would be the mean
 RANDOM_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "random")
 
 
@@ -56,15 +58,31 @@ def load_runs(runs_dir):
         with open(os.path.join(root, "config.json")) as f:
             config = json.load(f)
         with open(os.path.join(root, "progress.csv"), newline="") as f:
-            rows = list(csv.DictReader(f))
+            reader = csv.DictReader(f)
+            rows = list(reader)
+        damaged = damage(rows, reader.fieldnames or [])
         runs.append(dict(dir=root, env=config["env"], replay=label(config), strategy=config["replay"],
-                         seed=config["seed"], steps=config["steps"], reached=int(rows[-1]["step"]) if rows else 0,
+                         seed=config["seed"], steps=config["steps"], damaged=damaged,
+                         reached=int(rows[-1]["step"]) if rows and not damaged else 0,
                          learning_starts=config.get("learning_starts", 0), zeta_target=config.get("zeta_target"),
                          algo=config.get("algo", "masac"), rows=rows))
     if len({r["algo"] for r in runs}) > 1:  # learners side by side: their configurations stay apart
         for r in runs:
             r["replay"] += f" [{r['algo']}]" if r["algo"] != "masac" else ""
     return runs
+
+
+def damage(rows, header):
+    """What is wrong with a progress.csv's rows (dicts from csv.DictReader), or None: a line with
+    more or fewer fields than the header, or a step that is not a whole number."""
+    for k, r in enumerate(rows, start=2):
+        if None in r:
+            return f"line {k} has {len(header) + len(r[None])} fields, the header {len(header)}"
+        if None in r.values():
+            return f"line {k} has fewer fields than the header's {len(header)}"
+        if not r["step"].isdigit():
+            return f"line {k}: step {r['step']!r} is not a whole number"
+    return None
 
 
 def label(config):
@@ -83,10 +101,26 @@ def label(config):
     return name
 
 
+# tab10's last four, then tab20b's: no configuration beyond the six strategies takes one of theirs
+EXTRA_COLOURS = ["C6", "C7", "C8", "C9"] + [f"#{r:02x}{g:02x}{b:02x}" for r, g, b in (
+    (57, 59, 121), (99, 121, 57), (140, 109, 49), (132, 60, 57), (123, 65, 115), (82, 84, 163), (181, 207, 107),
+    (231, 186, 82), (214, 97, 107), (206, 109, 189), (107, 110, 207), (140, 162, 82), (189, 158, 57),
+    (173, 73, 74), (165, 81, 148), (156, 158, 222), (206, 219, 156), (231, 203, 148), (231, 150, 156),
+    (222, 158, 214))]
+
+
 def colour(name, names):
-    """A configuration's colour: a strategy keeps its own in every figure; others follow them."""
+    """A configuration's colour: a strategy keeps its own in every figure (C0-C5); every other
+    configuration in names gets one of its own, none of the strategies'."""
+    if name in STRATEGIES:
+        return f"C{list(STRATEGIES).index(name)}"
     extras = sorted(n for n in names if n not in STRATEGIES)
-    return f"C{list(STRATEGIES).index(name) if name in STRATEGIES else (len(STRATEGIES) + extras.index(name)) % 10}"
+    return EXTRA_COLOURS[extras.index(name) % len(EXTRA_COLOURS)]
+
+
+def shown(name):
+    """A configuration's name in a figure: pc and pcper with Algorithm 1's controller say so."""
+    return f"{name} (paper's controller)" if name in ("pc", "pcper") else name
 
 
 def window_means(run):
@@ -131,7 +165,7 @@ def cells(runs, fraction=FINAL_FRACTION):
     once; also the unfinished runs and the duplicated seeds ((kept, also) folder pairs)."""
     table, unfinished, duplicates = {}, [], []
     for run in sorted(runs, key=lambda r: r["dir"]):
-        if run["reached"] < run["steps"]:
+        if run["damaged"] or run["reached"] < run["steps"]:
             unfinished.append(run)
             continue
         cell = table.setdefault((run["env"], run["reached"]), {}).setdefault(run["replay"], {})
@@ -163,17 +197,6 @@ def iqm_interval(x, rng, level=LEVEL):
         return float("nan"), float("nan")
     resampled = iqm(x[rng.integers(0, len(x), (RESAMPLES, len(x)))])
     return tuple(np.quantile(resampled, [(1 - level) / 2, (1 + level) / 2]))
-
-
-def mean_difference_interval(a, b, level, rng):
-    """A BCa bootstrap interval of mean(a) - mean(b), each group resampled apart."""
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    if np.ptp(a) == 0 and np.ptp(b) == 0:  # no spread: the bootstrap has nothing to resample
-        return a.mean() - b.mean(), a.mean() - b.mean()
-    res = stats.bootstrap((a, b), lambda x, y, axis: x.mean(axis) - y.mean(axis), vectorized=True,
-                          paired=False, confidence_level=level, n_resamples=RESAMPLES, method="BCa",
-                          random_state=rng)
-    return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
 def welch(a, b, level):
@@ -213,22 +236,23 @@ def holm_levels(pvalues, level=LEVEL):
     return adjusted, levels
 
 
-def verdict(low, high, n_a, n_b):
-    """The only words the report uses for a difference: better or worse when the corrected
-    interval excludes 0 and both sides have at least 5 seeds."""
-    if min(n_a, n_b) >= 5 and (low > 0 or high < 0):
-        return "better" if low > 0 else "worse"
-    return f"no detectable difference (n = {n_a} vs {n_b})"
+def verdict(diff, p_holm, level=LEVEL):
+    """The only words the report uses for a difference: better or worse where Holm's step-down rule
+    rejects equality (the Holm-adjusted p-value below 1 - level), else no detectable difference."""
+    if p_holm < round(1 - level, 12):  # 1 - 0.95 is 0.05 plus rounding
+        return "better" if diff > 0 else "worse"
+    return "no detectable difference"
 
 
 def compare(ours, baselines, rng, level=LEVEL):
-    """pcper's final returns against each baseline's: {name: dict(diff, words, and with two seeds or
-    more a side: low, high (Welch), bca_low, bca_high, level, p, p_holm, poi, poi_low, poi_high)},
-    Holm-corrected across the baselines that have an interval. Welch's interval decides the words:
-    at 5 seeds a bootstrap interval covers the true difference less often than its level says."""
-    out = {b: dict(diff=float(np.mean(ours) - np.mean(theirs)), words="one seed on a side: no interval, "
-                   "no detectable difference") for b, theirs in baselines.items()}
-    tested = [b for b, theirs in baselines.items() if min(len(ours), len(theirs)) >= 2]
+    """Final returns of ours against each baseline's: {name: dict(diff, words, and with MIN_SEEDS or
+    more a side: low, high (Welch's interval at the Holm level), level, p, p_holm, poi, poi_low,
+    poi_high)}, Holm-corrected across the baselines that are tested. Below MIN_SEEDS a side no
+    interval or test is made: a bootstrap of so few seeds covers less often than its level says."""
+    out = {b: dict(diff=float(np.mean(ours) - np.mean(theirs)),
+                   words=f"too few seeds for an interval (n = {len(ours)} vs {len(theirs)})")
+           for b, theirs in baselines.items()}
+    tested = [b for b, theirs in baselines.items() if min(len(ours), len(theirs)) >= MIN_SEEDS]
     if not tested:
         return out
     pvalues = np.array([welch(ours, baselines[b], level)[0] for b in tested])
@@ -236,11 +260,10 @@ def compare(ours, baselines, rng, level=LEVEL):
     for b, p, p_holm, lvl in zip(tested, pvalues, adjusted, levels):
         theirs = baselines[b]
         low, high = welch(ours, theirs, lvl)[1]
-        bca_low, bca_high = mean_difference_interval(ours, theirs, lvl, rng)
         poi_low, poi_high = improvement_interval(ours, theirs, level, rng)
-        out[b].update(low=low, high=high, bca_low=bca_low, bca_high=bca_high, level=lvl, p=p, p_holm=p_holm,
-                      poi=probability_of_improvement(ours, theirs), poi_low=poi_low, poi_high=poi_high,
-                      words=verdict(low, high, len(ours), len(theirs)))
+        words = verdict(out[b]["diff"], p_holm, level) + f" (n = {len(ours)} vs {len(theirs)})"
+        out[b].update(low=low, high=high, level=lvl, p=p, p_holm=p_holm, poi=probability_of_improvement(ours, theirs),
+                      poi_low=poi_low, poi_high=poi_high, words=words)
     return out
 
 
@@ -249,19 +272,24 @@ def improvement(ours, best):
     return (ours - best) / abs(best)
 
 
+def resampled_means(x, rng):
+    """RESAMPLES bootstrap means of x (n,): (RESAMPLES,)."""
+    x = np.asarray(x, float)
+    return x[rng.integers(0, len(x), (RESAMPLES, len(x)))].mean(1)
+
+
 def headline(groups, rng, level=LEVEL):
     """The paper's average: the mean over tasks of pcper's % improvement over each task's strongest
-    baseline, with a percentile bootstrap interval resampling the seeds of every group.
-    groups: [(pcper finals, strongest baseline's finals)]. Returns (gain, low, high) in %."""
-    gain = 100 * np.mean([improvement(np.mean(a), np.mean(b)) for a, b in groups])
-    if min(min(len(a), len(b)) for a, b in groups) < 2:
+    baseline, with a percentile bootstrap interval resampling the seeds of every group; the strongest
+    baseline is chosen again inside each resample. groups: [(pcper finals, {baseline: finals})].
+    Returns (gain, low, high) in %; no interval below MIN_SEEDS seeds in any group."""
+    gain = 100 * np.mean([improvement(np.mean(a), max(np.mean(b) for b in bs.values())) for a, bs in groups])
+    if min(min(len(a), *(len(b) for b in bs.values())) for a, bs in groups) < MIN_SEEDS:
         return gain, float("nan"), float("nan")
     draws = []
-    for a, b in groups:
-        a, b = np.asarray(a, float), np.asarray(b, float)
-        ma = a[rng.integers(0, len(a), (RESAMPLES, len(a)))].mean(1)
-        mb = b[rng.integers(0, len(b), (RESAMPLES, len(b)))].mean(1)
-        draws.append((ma - mb) / np.abs(mb))
+    for a, bs in groups:
+        best = np.max([resampled_means(b, rng) for b in bs.values()], axis=0)
+        draws.append((resampled_means(a, rng) - best) / np.abs(best))
     low, high = np.quantile(100 * np.mean(draws, axis=0), [(1 - level) / 2, (1 + level) / 2])
     return gain, float(low), float(high)
 
@@ -280,9 +308,11 @@ def random_reference(env, random_dir=RANDOM_DIR):
 def cell_text(cell, env, s):
     v = finals(cell)
     text = f"{v.mean():.2f} ± {v.std(ddof=1):.2f} (n={len(v)})" if len(v) > 1 else f"{v[0]:.2f} (n=1)"
-    if len(v) > 1:
+    if len(v) >= MIN_SEEDS:
         low, high = iqm_interval(v, np.random.default_rng(0))
         text += f"<br>IQM {iqm(v):.2f} [{low:.2f}, {high:.2f}]"
+    elif len(v) >= MIN_IQM_SEEDS:
+        text += f"<br>IQM {iqm(v):.2f} (too few seeds for an interval)"
     curve = np.array([x["curve"] for x in cell.values()])
     text += f"<br>curve {curve.mean():.2f}" + (f" ± {curve.std(ddof=1):.2f}" if len(curve) > 1 else "")
     window = np.array([x["window"] for x in cell.values()])
@@ -308,7 +338,8 @@ def table_markdown(runs, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
              "masac." if len(learners) > 1 else ""), "",
              f"Final return: per run, the mean of its evaluations (deterministic policy) in the last "
              f"{100 * fraction:g} % of its steps, at least one; per cell, mean ± std over seeds (n seeds), "
-             f"then the interquartile mean (IQM) with a 95 % bootstrap interval over seeds. 'curve' is "
+             f"then the interquartile mean (IQM; from {MIN_IQM_SEEDS} seeds) with a 95 % bootstrap interval over "
+             f"seeds (from {MIN_SEEDS}). 'curve' is "
              "the mean of every evaluation of a run (the area under its curve), mean ± std over seeds. "
              "Aggregation over agents: the mean for spread and the MaMuJoCo tasks, the sum for multiwalker "
              "(see the README's Departures). 'paper' is Table I at the paper's budget (300k or 400k steps). "
@@ -324,12 +355,11 @@ def table_markdown(runs, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
                f" ({random['episodes']} episodes)") if random else "not measured"
         lines.append(f"| {env} | {budget} | {AGGREGATION[env]} | " + " | ".join(cells_) + f" | {ref} |")
     lines += ["", "PC-PER against each baseline (uniform, IS, ReF-ER), per task and budget: the difference "
-              "of mean final returns with two intervals at the Holm-corrected level (Holm across the "
-              "baselines): Welch's t interval, and a BCa bootstrap interval (at 5 seeds the BCa interval "
-              "covers the true difference less often than its level says, so Welch's decides the words); "
-              "Welch's p-value, also Holm-adjusted; and the probability that a pcper seed beats a baseline "
-              "seed, with a 95 % bootstrap interval. 'better' or 'worse' only when the corrected Welch "
-              "interval excludes 0 and both sides have 5 seeds or more.", ""]
+              "of mean final returns with Welch's t interval at the Holm-corrected level (Holm across the "
+              "baselines), Welch's p-value and its Holm-adjusted value, and the probability that a pcper "
+              "seed beats a baseline seed, with a 95 % bootstrap interval. 'better' or 'worse' only where "
+              "Holm's step-down rule rejects equality (Holm-adjusted p < 0.05). With fewer than "
+              f"{MIN_SEEDS} seeds a side, only the means: too few seeds for an interval.", ""]
     groups, rng = [], np.random.default_rng(0)
     for (env, budget), by_replay in table.items():
         present = {b: finals(by_replay[b]) for b in BASELINES if b in by_replay}
@@ -339,16 +369,22 @@ def table_markdown(runs, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
             continue
         ours = finals(by_replay["pcper"])
         best = max(present, key=lambda b: present[b].mean())
-        groups.append((ours, present[best]))
+        groups.append((ours, present))
         lines.append(f"- {env}, {budget} steps: pcper {ours.mean():.2f}; strongest baseline by mean final "
                      f"return: {best} ({present[best].mean():.2f})")
         lines += comparison_lines("pcper", ours, present, rng)
     if groups:
         gain, low, high = headline(groups, rng)
-        interval = f" [{low:+.1f}, {high:+.1f}] (95 % bootstrap over seeds)" if low == low else " (no interval: one seed)"
+        interval = (f" [{low:+.1f}, {high:+.1f}] (95 % bootstrap over seeds, the strongest baseline chosen in "
+                    "each resample)" if low == low else f" (too few seeds for an interval: fewer than {MIN_SEEDS})")
         lines += ["", f"Average improvement over the strongest baseline, over {len(groups)} task(s): "
                   f"{gain:+.1f} %{interval}; the paper reports +{PAPER_GAIN} % at its budgets."]
     lines += window_comparisons(table, rng)
+    damaged = [r for r in unfinished if r["damaged"]]
+    unfinished = [r for r in unfinished if not r["damaged"]]
+    if damaged:
+        lines += ["", "Set aside: runs whose progress.csv is damaged: " + ", ".join(
+            f"{os.path.basename(r['dir'])} ({r['damaged']})" for r in damaged)]
     if unfinished:
         lines += ["", "Set aside: unfinished runs (steps reached of the budget): " + ", ".join(
             f"{os.path.basename(r['dir'])} ({r['reached']} of {r['steps']})" for r in unfinished)]
@@ -365,9 +401,8 @@ def comparison_lines(name, ours, baselines, rng):
         if "low" not in c:
             lines.append(f"  - vs {b}: {c['diff']:+.2f}, {c['words']}")
             continue
-        lines.append(f"  - vs {b}: {c['diff']:+.2f}, {100 * c['level']:.1f} % intervals Welch "
-                     f"[{c['low']:+.2f}, {c['high']:+.2f}], BCa [{c['bca_low']:+.2f}, {c['bca_high']:+.2f}]; "
-                     f"Welch p = {c['p']:.3f} (Holm {c['p_holm']:.3f}), "
+        lines.append(f"  - vs {b}: {c['diff']:+.2f}, {100 * c['level']:.1f} % Welch interval "
+                     f"[{c['low']:+.2f}, {c['high']:+.2f}]; Welch p = {c['p']:.3f} (Holm {c['p_holm']:.3f}), "
                      f"P({name} > {b}) = {c['poi']:.2f} [{c['poi_low']:.2f}, {c['poi_high']:.2f}]: {c['words']}")
     return lines
 
@@ -408,12 +443,14 @@ def paper_value(env, strategy):
 
 def plot_curves(runs, env, strategies, path, title, random=None):
     """Evaluation return against steps: the mean over seeds with markers at the evaluations and a
-    ±1 std band, one colour per strategy; random play dashed, the paper's Table I as stars at the right."""
+    ±1 std band (sample std, as in the tables), one colour per configuration; random play dashed; the
+    paper's Table I, at its own budget, in a note beside the axes, so it neither sits at this budget's
+    x nor stretches the y-axis."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(7.5, 4.8))
-    aggregation, right = AGGREGATION[env], max([r["reached"] for r in runs if r["env"] == env] or [1])
+    fig, ax = plt.subplots(figsize=(10, 4.8))
+    aggregation = AGGREGATION[env]
     for s in strategies:
         curves = {r["seed"]: evaluations(r, aggregation) for r in runs if r["env"] == env and r["replay"] == s}
         curves = [c for c in curves.values() if len(c[0])]
@@ -421,22 +458,23 @@ def plot_curves(runs, env, strategies, path, title, random=None):
             continue
         k = min(len(c[0]) for c in curves)  # the evaluations every seed reached
         steps, returns = curves[0][0][:k], np.array([c[1][:k] for c in curves])
-        mean, std = returns.mean(0), returns.std(0)
-        color = colour(s, {r["replay"] for r in runs})  # a strategy keeps its colour in Fig. 2 and Fig. 3
-        ax.plot(steps, mean, marker="o", markersize=3, label=f"{s} (n={len(curves)})", color=color)
+        mean = returns.mean(0)
+        std = returns.std(0, ddof=1) if len(returns) > 1 else np.zeros_like(mean)
+        color = colour(s, {r["replay"] for r in runs})  # a configuration keeps its colour in every figure
+        ax.plot(steps, mean, marker="o", markersize=3, label=f"{shown(s)} (n={len(curves)})", color=color)
         ax.fill_between(steps, mean - std, mean + std, alpha=0.2, color=color)
-        if paper_value(env, s) is not None:
-            ax.scatter([right], [paper_value(env, s)], marker="*", s=110, color=color, clip_on=False, zorder=3)
     if random is not None:
         ax.axhline(random["return"][aggregation]["mean"], color="grey", linestyle="--", linewidth=1,
                    label="random play")
-    if any(paper_value(env, s) is not None for s in strategies):
-        ax.scatter([], [], marker="*", s=110, color="black",
-                   label=f"paper, {PAPER_BUDGET[env] // 1000}k steps (drawn at {right // 1000}k)")
+    paper = [(s, paper_value(env, s)) for s in strategies if paper_value(env, s) is not None]
+    if paper:
+        note = "\n".join([f"paper, {PAPER_BUDGET[env] // 1000}k steps:"] + [f"{shown(s)} {v:g}" for s, v in paper])
+        ax.text(1.02, 0.0, note, transform=ax.transAxes, fontsize=8, va="bottom", ha="left")
     ax.set_xlabel("environment steps")
     ax.set_ylabel(f"evaluation return ({aggregation} over agents)")
     ax.set_title(title)
-    ax.legend(fontsize=8, title="band: ±1 std over the n seeds", title_fontsize=8)
+    ax.legend(fontsize=8, title="band: ±1 std over the n seeds", title_fontsize=8, loc="upper left",
+              bbox_to_anchor=(1.01, 1.0))
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -492,7 +530,7 @@ def plot_diagnostics(runs, env, path):
     legend = axes.flat[-1]
     for s in names:
         seeds = len({r["seed"] for r in windowed_runs if r["replay"] == s})
-        legend.plot([], [], color=colour(s, names), label=f"{s} ({seeds} seed{'s' * (seeds != 1)})")
+        legend.plot([], [], color=colour(s, names), label=f"{shown(s)} ({seeds} seed{'s' * (seeds != 1)})")
     legend.legend(fontsize=9, loc="center")
     legend.axis("off")
     fig.suptitle(f"The consistency window on {env}: mean over seeds (bold), each seed (faint)")
@@ -508,7 +546,8 @@ def learning_mean(run, column):
 
 
 def tradeoff_points(runs, env):
-    """Per configuration: (name, mean window fraction, final-return IQM, its 95 % interval, replay age,
+    """Per configuration: (name, mean window fraction, final-return IQM (the mean below MIN_IQM_SEEDS
+    seeds), its 95 % interval (nan below MIN_SEEDS), replay age,
     window_violation), means over seeds of the learning rows' means. Without a window (uniform,
     per, is, refer) every row may be replayed: the fraction is 1 and the violation undefined."""
     rng, points = np.random.default_rng(0), []
@@ -518,7 +557,9 @@ def tradeoff_points(runs, env):
         windows = np.array([window_means(r) for r in group])
         fraction = float(np.nanmean(windows[:, 0])) if windowed(name) else 1.0
         violation = float(np.nanmean(windows[:, 1])) if windowed(name) else float("nan")
-        points.append((name, fraction, float(iqm(finals_)), iqm_interval(finals_, rng),
+        value = float(iqm(finals_)) if len(finals_) >= MIN_IQM_SEEDS else float(finals_.mean())
+        interval = iqm_interval(finals_, rng) if len(finals_) >= MIN_SEEDS else (float("nan"),) * 2
+        points.append((name, fraction, value, interval,
                        float(np.mean([learning_mean(r, "replay_age") for r in group])), violation))
     return points
 
@@ -537,13 +578,14 @@ def plot_tradeoff(runs, env, path, title):
     for name, fraction, value, (low, high), age, violation in points:
         color = colour(name, names)
         yerr = None if low != low else [[value - low], [high - value]]
-        left.errorbar([fraction], [value], yerr=yerr, fmt="o", color=color, capsize=4, label=name)
+        left.errorbar([fraction], [value], yerr=yerr, fmt="o", color=color, capsize=4, label=shown(name))
         right.scatter([fraction], [age], marker="o", color=color)
         if violation == violation:
             violation_ax.scatter([fraction], [violation], marker="s", facecolors="none", edgecolors=color)
     left.set_xlabel("mean window fraction over learning rows (1: every row)")
     left.set_ylabel(f"final return, IQM over seeds ({AGGREGATION[env]} over agents)")
-    left.legend(fontsize=8, title="bars: 95 % bootstrap interval", title_fontsize=8)
+    left.legend(fontsize=8, title=f"IQM (the mean below {MIN_IQM_SEEDS} seeds); bars: 95 % bootstrap "
+                f"interval (from {MIN_SEEDS} seeds)", title_fontsize=8)
     right.set_xlabel("mean window fraction over learning rows (1: every row)")
     right.set_ylabel("replay age, mean over learning rows (steps): circles")
     violation_ax.set_ylabel("window_violation, mean over learning rows: squares")
@@ -571,7 +613,8 @@ def write_report(runs_dir, out, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
     for env, budget in table:
         several = len([1 for e, _ in table if e == env]) > 1
         suffix = ("" if len(table) == 1 else f"_{env}") + (f"_{budget}" if several else "")
-        group = [r for r in runs if r["env"] == env and r["reached"] == budget and r["reached"] >= r["steps"]]
+        group = [r for r in runs if r["env"] == env and r["reached"] == budget and r["reached"] >= r["steps"]
+                 and not r["damaged"]]
         present = {r["replay"] for r in group}
         n = max(len({r["seed"] for r in group if r["replay"] == s}) for s in present)
         random = random_reference(env, random_dir)
@@ -658,7 +701,8 @@ def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["noise"]:
         return noise_main(argv[1:])
-    p = argparse.ArgumentParser(prog="run.py report", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="run.py report", description=" ".join(__doc__.split("\n\n")[0].split()) +
+                                " An --out folder that holds a report already is kept unless --overwrite.")
     p.error = lambda message: p.exit(2, f"{p.prog}: error: {message}\n")  # one line, no usage dump
     p.add_argument("runs_dir", help="a folder of run folders (searched recursively)")
     p.add_argument("--out", default=None, help="where to write (default: RUNS_DIR/report)")
@@ -667,12 +711,18 @@ def main(argv=None):
                         f"steps (default: {FINAL_FRACTION})")
     p.add_argument("--random", default=RANDOM_DIR, help="where the random-play references are "
                    "(<task>.json, from python run.py random; default: results/random)")
+    p.add_argument("--overwrite", action="store_true", help="replace the report in an --out folder that has one "
+                   "(RUNS_DIR/report, the default, is always re-drawn)")
     a = p.parse_args(argv)
     if not os.path.isdir(a.runs_dir):
         p.error(f"{a.runs_dir}: not a folder")
     if not 0 < a.final_fraction <= 1:
         p.error(f"--final-fraction must be in (0, 1]; got {a.final_fraction}")
-    out = write_report(a.runs_dir, a.out or os.path.join(a.runs_dir, "report"), a.final_fraction, a.random)
+    out = a.out or os.path.join(a.runs_dir, "report")
+    if a.out and os.path.isfile(os.path.join(out, "table.md")) and not a.overwrite:
+        p.error(f"--out {out} holds a report already (it may be a committed result): give another --out, "
+                "or --overwrite")
+    out = write_report(a.runs_dir, out, a.final_fraction, a.random)
     print(f"report written to {out}", file=sys.stderr)
     return out
 

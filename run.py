@@ -104,7 +104,7 @@ def env_option(text):
 
 def replay_list(text):
     """--replay: one strategy, a comma-separated list, or 'all'."""
-    names = list(STRATEGIES) if text == "all" else [t.strip() for t in text.split(",") if t.strip()]
+    names = list(STRATEGIES) if text == "all" else [t.strip() for t in text.split(",")]
     unknown = [t for t in names if t not in STRATEGIES]
     if unknown or not names:
         raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (choose from {', '.join(STRATEGIES)}, "
@@ -124,8 +124,11 @@ def seed_list(text):
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a count, a range A-B or a comma-separated list of seeds; "
                                          f"got {text!r}")
-    if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
-        raise argparse.ArgumentTypeError(f"expected at least one distinct seed >= 0; got {text!r}")
+    if not seeds or min(seeds) < 0:
+        raise argparse.ArgumentTypeError(f"expected at least one seed >= 0; got {text!r}")
+    repeated = sorted({s for s in seeds if seeds.count(s) > 1})
+    if repeated:
+        raise argparse.ArgumentTypeError(f"seed {', '.join(map(str, repeated))} is repeated in {text!r}")
     return seeds
 
 
@@ -163,7 +166,7 @@ def build_parser():
     a("--batch-size", type=positive(int), default=128, help="minibatch size")
     a("--buffer-size", type=positive(int), default=5_000_000, help="replay capacity")
     a("--learning-starts", type=non_negative_int, default=5000,
-      help="steps collected by the initial actors before the first update")
+      help="steps collected by the initial actors before the first update; at least --batch-size")
     a("--learning-rate", "--lr", dest="lr", type=positive(float), default=1e-3, help="Adam learning rate")
     a("--gamma", type=positive(float), default=0.99, help="discount, in (0, 1]")
     a("--tau", type=positive(float), default=0.005, help="Polyak coefficient of the target critics, in (0, 1]")
@@ -263,6 +266,57 @@ def check_args(parser, args):
         parser.error(f"--steps {args.steps} is not above --learning-starts {args.learning_starts}: "
                      "the run would never train")
     check_env_options(parser, args.env, args.env_option)
+
+
+# flags that only some runs read: (who reads them, whether a run with these settings does)
+USED_BY = {
+    **{f: ("pc and pcper", lambda a: STRATEGIES[a.replay]["windowed"])
+       for f in ("--controller", "--zeta-target", "--kappa", "--ladder-steps", "--min-window", "--no-clamp",
+                 "--refresh-rows", "--refresh-every", "--no-age-refresh", "--strict-window")},
+    "--window-frac": ("--controller quantile with pc or pcper",
+                      lambda a: STRATEGIES[a.replay]["windowed"] and a.controller == "quantile"),
+    **{f: ("per and pcper", lambda a: STRATEGIES[a.replay]["prioritized"])
+       for f in ("--per-alpha", "--per-eps", "--per-beta0")},
+    **{f: ("--replay is", lambda a: a.replay == "is") for f in ("--is-clip", "--is-no-normalize")},
+    **{f: ("--replay refer", lambda a: a.replay == "refer")
+       for f in ("--refer-c", "--refer-a", "--refer-d", "--refer-eta", "--refer-beta0")},
+    **{f: ("--algo matd3", lambda a: a.algo == "matd3")
+       for f in ("--explore-std", "--target-std", "--target-clip", "--policy-delay")},
+    **{f: ("--algo masac", lambda a: a.algo == "masac") for f in ("--alpha", "--no-autotune")},
+}
+
+
+def unread(settings):
+    """The flags of USED_BY that a run with these settings (a Namespace, or config.json's dict) ignores."""
+    settings = argparse.Namespace(**settings) if isinstance(settings, dict) else settings
+    return {flag for flag, (_, reads) in USED_BY.items() if not reads(settings)}
+
+
+def refuse_unread(parser, runs, given):
+    """Refuse a flag set on the command line (given) that none of the runs (Namespaces) reads."""
+    for flag in given:
+        if all(flag in unread(a) for a in runs):
+            what = sorted({f"--algo {a.algo} --replay {a.replay}" + (f" --controller {a.controller}"
+                           if flag == "--window-frac" and STRATEGIES[a.replay]["windowed"] else "") for a in runs})
+            parser.error(f"{flag} applies to {USED_BY[flag][0]} only; {'this run is' if len(what) == 1 else 'these runs are'} "
+                         f"{', '.join(what)}")
+
+
+def check_launch(parser, args, argv):
+    """What a single run or a grid is given that it would ignore; before anything starts."""
+    given = given_flags(parser, argv)
+    grid = len(args.replay) > 1 or args.seeds is not None
+    if args.seeds is not None and "--seed" in given:
+        parser.error("--seed and --seeds: give one seed (--seed) or a grid of them (--seeds), not both")
+    if not grid and args.ray:
+        parser.error("--ray runs a grid's runs as Ray tasks; a single run has none: give --seeds or several "
+                     "--replay strategies, or leave --ray out")
+    if not grid and "--workers" in given:
+        parser.error("--workers sets how many of a grid's runs go at once; a single run has one: give --seeds "
+                     "or several --replay strategies, or leave --workers out")
+    if os.path.exists(args.runs_dir) and not os.path.isdir(args.runs_dir):
+        parser.error(f"--runs-dir {args.runs_dir}: is a file, not a folder")
+    return given
 
 
 def check_device(parser, device):
@@ -659,6 +713,7 @@ def train_run(parser, args, argv):
         run_dir = args.resume
     else:
         check_args(parser, args)
+        refuse_unread(parser, [args], given_flags(parser, argv))
         stamp = time.strftime("%Y%m%d-%H%M%S")
         run_dir = os.path.join(args.runs_dir, f"{args.env}__{args.replay}__{args.seed}__{stamp}")
     try:  # everything that can refuse the settings comes before the run folder is made
@@ -750,14 +805,20 @@ def single_run_config(args):
 
 # --- grids: every strategy x seed, locally or on Ray -------------------------------------------
 
-def strip_flags(argv, names):
-    """argv without the given flags and their values (as --flag VALUE or --flag=VALUE)."""
+def switches(parser):
+    """The option strings that take no value (--no-clamp, --strict-window, ...)."""
+    return {o for a in parser._actions if a.nargs == 0 for o in a.option_strings}
+
+
+def strip_flags(argv, names, switches=()):
+    """argv without the given flags and their values (as --flag VALUE or --flag=VALUE; a switch
+    has none)."""
     out, skip = [], False
     for token in argv:
         if skip:
             skip = False
         elif token in names:
-            skip = True
+            skip = token not in switches
         elif token.split("=", 1)[0] not in names:
             out.append(token)
     return out
@@ -793,8 +854,11 @@ def find_run(args):
 
 
 def same_experiment(a, b):
-    """Two configs describe the same experiment: the budget may grow, and the folder may have moved."""
-    differ_freely = ("steps", "runs_dir")
+    """Two configs describe the same experiment: the budget may grow, the folder may have moved, and
+    settings that the run does not read (a uniform run's refresh, say) may differ."""
+    parser = build_parser()
+    dest = {o: act.dest for act in parser._actions for o in act.option_strings}
+    differ_freely = {"steps", "runs_dir"} | {dest[f] for f in unread(a) | unread(b)}
     return {k: v for k, v in a.items() if k not in differ_freely} == {k: v for k, v in b.items() if k not in differ_freely}
 
 
@@ -803,21 +867,31 @@ def run_grid(parser, args, argv):
     interrupted ones resumed; then the report. Returns the report folder."""
     # absolute paths: a worker process or Ray task may start elsewhere
     args.runs_dir = os.path.abspath(args.runs_dir)
-    jobs, base = [], strip_flags(argv, ("--replay", "--seeds", "--seed", "--workers", "--ray", "--runs-dir"))
+    jobs, checked = [], []
+    base = strip_flags(argv, ("--replay", "--seeds", "--seed", "--workers", "--ray", "--runs-dir"), switches(parser))
     base += ["--runs-dir", args.runs_dir]
+    planned = []
     for replay in args.replay:
         for seed in (args.seeds if args.seeds is not None else [args.seed]):
             job = base + ["--replay", replay, "--seed", str(seed)]
             job_args = parser.parse_args(job)
             job_args.replay = replay
             check_args(parser, job_args)
-            existing = find_run(job_args)
-            done = checkpoint_step(existing) if existing else 0
-            if existing and done >= job_args.steps:
-                print(f"skip {existing}: complete ({done} steps)", file=sys.stderr)
-                continue
-            jobs.append(["--resume", existing, "--steps", str(job_args.steps),
-                         "--checkpoint-minutes", str(job_args.checkpoint_minutes)] if existing else job)
+            checked.append(job_args)
+            # a grid's flag goes only to the runs that read it: the others record their defaults
+            planned.append((replay, strip_flags(job, sorted(unread(job_args)), switches(parser))))
+    refuse_unread(parser, checked, given_flags(parser, argv))
+    for replay, job in planned:
+        job_args = parser.parse_args(job)
+        job_args.replay = replay
+        check_args(parser, job_args)
+        existing = find_run(job_args)
+        done = checkpoint_step(existing) if existing else 0
+        if existing and done >= job_args.steps:
+            print(f"skip {existing}: complete ({done} steps)", file=sys.stderr)
+            continue
+        jobs.append(["--resume", existing, "--steps", str(job_args.steps),
+                     "--checkpoint-minutes", str(job_args.checkpoint_minutes)] if existing else job)
     if args.workers * args.threads > (os.cpu_count() or 1):
         print(f"warning: {args.workers} workers x {args.threads} threads exceed the {os.cpu_count()} cores",
               file=sys.stderr)
@@ -898,14 +972,18 @@ def run_on_ray(commands, address, threads):
 
 
 def random_play(argv):
-    """python run.py random --env TASK: the return of uniform-random actions on the evaluation
-    episodes, written to OUT/<task>.json for the report's random-play reference."""
-    p = Parser(prog="run.py random", description=random_play.__doc__.split("\n")[0])
+    """Measure the return of uniform-random actions on a task's evaluation episodes and write it to
+    OUT/<task>.json, the report's random-play reference; an existing file is kept unless --overwrite."""
+    p = Parser(prog="run.py random", description=" ".join(random_play.__doc__.split()))
     p.add_argument("--env", choices=list(TASKS), required=True, help="the task")
     p.add_argument("--episodes", type=positive(int), default=200, help="episodes (default: 200)")
     p.add_argument("--seed", type=non_negative_int, default=0, help="the evaluation seed and the actions' (default: 0)")
     p.add_argument("--out", default=report.RANDOM_DIR, help="the folder for <task>.json (default: results/random)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing <task>.json")
     a = p.parse_args(argv)
+    path = os.path.join(a.out, f"{a.env}.json")
+    if os.path.exists(path) and not a.overwrite:
+        p.error(f"{path} exists already (it may be a committed result): give another --out, or --overwrite")
     env, rng = make_env(a.env), np.random.default_rng(a.seed)
     returns = episode_returns(lambda obs: [rng.uniform(-1, 1, d).astype(np.float32) for d in env.act_dims],
                               env, a.seed, a.episodes)
@@ -915,7 +993,6 @@ def random_play(argv):
                   **{"return": {agg: dict(mean=float(r.mean()), std=float(r.std(ddof=1)))
                                 for agg, r in (("mean", returns.mean(1)), ("sum", returns.sum(1)))}})
     os.makedirs(a.out, exist_ok=True)
-    path = os.path.join(a.out, f"{a.env}.json")
     write_json(path, result)
     print(f"random play on {a.env}: {result['return']['mean']['mean']:.3f} per agent over {a.episodes} "
           f"episodes; written to {path}", file=sys.stderr)
@@ -978,6 +1055,13 @@ def episode_summary(returns):
     return dict(mean=mean, std=std, low=mean - half, high=mean + half, returns=[float(r) for r in returns])
 
 
+def ray_address_apart(argv):
+    """argv with a bare --ray (followed by a flag or nothing) written --ray=local, so that argparse
+    never takes the next flag for its address."""
+    return [("--ray=local" if t == "--ray" and (k + 1 == len(argv) or argv[k + 1].startswith("-")) else t)
+            for k, t in enumerate(argv)]
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["report"]:
@@ -987,8 +1071,12 @@ def main(argv=None):
     if argv[:1] == ["evaluate"]:
         return evaluate_run(argv[1:])
     parser = build_parser()
+    argv = ray_address_apart(argv)
     args = parser.parse_args(argv)
-    if not args.resume and (len(args.replay) > 1 or args.seeds is not None):
+    if args.resume:
+        return train_run(parser, args, argv).dir
+    check_launch(parser, args, argv)
+    if len(args.replay) > 1 or args.seeds is not None:
         return run_grid(parser, args, argv)
     return train_run(parser, args, argv).dir
 

@@ -190,3 +190,16 @@ def test_log_std_is_clamped_to_the_spec_range():
     for i in range(2):
         np.testing.assert_array_equal(psi[i]["log_std"], np.tile(expected[i], (3, 1)))
         np.testing.assert_array_equal(learner.snapshots(obs)[i]["log_std"], np.tile(expected[i], (3, 1)))
+
+
+def test_psi_new_is_the_policy_before_the_updates_actor_step():
+    torch.manual_seed(0)
+    learner = MASAC([3, 2], [2, 1], 4, hidden=16, lr=0.05)  # a large step, so that before and after differ
+    batch = random_rows([3, 2], [2, 1], 4, 64).sample(32)
+    before = [{k: v.copy() for k, v in p.items()} for p in learner.snapshots(batch.obs)]
+    out = learner.update(batch)
+    after = learner.snapshots(batch.obs)
+    for new, b, a in zip(out["psi_new"], before, after):
+        np.testing.assert_allclose(new["mean"], b["mean"], rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(new["log_std"], b["log_std"], rtol=1e-6, atol=1e-7)
+        assert not np.allclose(new["mean"], a["mean"], atol=1e-4)

@@ -25,7 +25,7 @@ def tiny_batch(rng, b=5):
     f = lambda *shape: rng.standard_normal(shape).astype(np.float32)
     return SimpleNamespace(obs=[f(b, o) for o in OBS], next_obs=[f(b, o) for o in OBS],
                            act=[np.tanh(f(b, a)) for a in ACT], rew=f(b, len(OBS)), state=f(b, STATE),
-                           next_state=f(b, STATE), terminated=np.array([0, 1, 0, 0, 1][:b], np.float32),
+                           next_state=f(b, STATE), terminated=np.resize(np.array([0, 1, 0, 0, 1], np.float32), b),
                            psi=[dict(mu=np.zeros((b, a), np.float32)) for a in ACT])
 
 
@@ -86,6 +86,47 @@ def test_exploration_noise_is_clipped_and_the_snapshot_is_mu_before_it():
     for a, p, m in zip(actions, psi, mu):
         assert a.min() >= -1 and a.max() <= 1 and (np.abs(a) == 1).any()  # std 5: most draws clipped
         np.testing.assert_array_equal(p["mu"], m)
+
+
+def test_exploration_and_smoothing_noise_have_their_stds():
+    torch.manual_seed(0)
+    learner = MATD3(OBS, ACT, STATE, hidden=8, explore_std=0.1, target_std=0.2)
+    obs = [np.random.default_rng(0).standard_normal((4000, o)).astype(np.float32) * 0.1 for o in OBS]
+    actions, _ = learner.act(obs)
+    mu, _ = learner.act(obs, deterministic=True)
+    for a, m in zip(actions, mu):
+        assert 0.095 < np.std(a - m) < 0.105
+    seen = []
+    target_q = learner.target_q
+    learner.target_q = lambda b, noise: seen.append(noise) or target_q(b, noise)
+    learner.update(tiny_batch(np.random.default_rng(1), b=4000))
+    assert 0.195 < float(seen[0].std()) < 0.205  # before its clip at 0.5
+
+
+def test_the_actor_climbs_the_first_twin_only():
+    torch.manual_seed(0)
+    learner = MATD3(OBS, ACT, STATE, hidden=8)
+    batch = tiny_batch(np.random.default_rng(2), b=64)
+    b = batch_tensors(batch, 3, "cpu")
+    actions = [np.tanh(mlp(learner.actor, i, batch.obs[i]))[:, :a] for i, a in enumerate(ACT)]
+    x = np.concatenate([batch.state, *actions], axis=1)
+    q1 = np.array([mlp(learner.critic, i, x)[:, 0] for i in range(len(OBS))])
+    q2 = np.array([mlp(learner.critic, len(OBS) + i, x)[:, 0] for i in range(len(OBS))])
+    assert not np.allclose(q1, np.minimum(q1, q2))  # the twins differ here: the choice shows
+    loss = learner._actor_step(b, learner.policy(b["obs"]))
+    np.testing.assert_allclose(loss, -q1.mean(axis=1), rtol=1e-5, atol=1e-6)
+
+
+def test_targets_move_by_tau_towards_the_online_networks():
+    torch.manual_seed(0)
+    learner = MATD3(OBS, ACT, STATE, hidden=8, tau=0.01)
+    rng = np.random.default_rng(3)
+    learner.update(tiny_batch(rng))  # a critic-only step: the targets stay
+    old = {k: [p.detach().clone() for p in getattr(learner, k).parameters()] for k in ("actor_target", "critic_target")}
+    learner.update(tiny_batch(rng))  # the actor's turn: both targets move
+    for k, online in (("actor_target", learner.actor), ("critic_target", learner.critic)):
+        for before, target, source in zip(old[k], getattr(learner, k).parameters(), online.parameters()):
+            torch.testing.assert_close(target, before + 0.01 * (source - before), rtol=1e-5, atol=1e-7)
 
 
 def test_a_deterministic_buffers_drift_is_the_l2_distance_averaged_over_agents():

@@ -107,6 +107,17 @@ def test_controller_three_cases(zeta, target, kappa, median):
 def test_controller_boundaries_leave_zeta_unchanged():
     assert adapt_radius(0.1, 1.5 * 0.04, 0.04, 3) == 0.1
     assert adapt_radius(0.1, 0.5 * 0.04, 0.04, 3) == 0.1
+    assert pcper.consistency_radius(0.1, 1.5 * 0.04, 0.04, 3) == 0.1
+    assert pcper.consistency_radius(0.1, 0.5 * 0.04, 0.04, 3) == 0.1
+    assert adapt_radius(0.1, float("nan"), 0.04, 3) == 0.1  # no drift measured yet
+
+
+def test_quantile_radius_counts_a_row_on_a_radius_as_inside():
+    zetas = Ladder(0.04, 3.0).zetas
+    drift = zetas[[3, 3, 3, 5]].astype(np.float32).astype(np.float64)  # on radii, as float32 caches them
+    drift[:3] = zetas[3]
+    assert pcper.quantile_radius(drift, 0.75, zetas) == zetas[3]
+    assert pcper.quantile_radius(drift, 1.0, zetas) == zetas[5] or drift[3] > zetas[5]
 
 
 @given(st.floats(1e-6, 10), st.floats(1e-4, 1), st.floats(1.01, 10), st.floats(0, 100))
@@ -814,13 +825,16 @@ class FlatAgainstLadder(RuleBasedStateMachine):
     the last bit; rows to update are drawn by the test, so both buffers see the same ones."""
 
     @initialize(strategy=st.sampled_from(["pcper", "pc", "per"]), per_weights=st.booleans(),
-                min_window=st.sampled_from([0, 8]), clamp=st.booleans(), seed=st.integers(0, 2 ** 16))
-    def start(self, strategy, per_weights, min_window, clamp, seed):
+                min_window=st.sampled_from([0, 8]), clamp=st.booleans(), seed=st.integers(0, 2 ** 16),
+                controller=st.sampled_from(list(pcper.CONTROLLERS)), steps=st.sampled_from([1, 4]),
+                frac=st.sampled_from([0.05, 0.3, 1.0]))
+    def start(self, strategy, per_weights, min_window, clamp, seed, controller, steps, frac):
         self.rng = np.random.default_rng(seed)
         make = lambda index: ReplayBuffer([3, 2], [1, 1], 2, 150, kind="deterministic", strategy=strategy,
                                           beta0=0.4 if per_weights else None, min_window=min_window,
                                           clamp_zeta=clamp, refresh_rows=20, refresh_every=1, median_rows=1000,
-                                          index=index, seed=seed)
+                                          index=index, controller=controller, window_frac=frac,
+                                          ladder_steps=steps, seed=seed)
         self.bufs = [make("flat"), make("ladder")]
 
     @rule(n=st.integers(1, 70), scale=st.sampled_from([0.0, 1e-3, 0.1, 3.0]))
@@ -853,8 +867,8 @@ class FlatAgainstLadder(RuleBasedStateMachine):
 
     @rule()
     def update_radius(self):
-        for buf in self.bufs:
-            buf.update_radius()
+        zetas = [buf.update_radius() for buf in self.bufs]
+        assert zetas[0] == zetas[1] and self.bufs[0].rung == self.bufs[1].rung
 
     @rule(rung=st.integers(-40, 40))
     def move_zeta(self, rung):  # anywhere on the ladder or off it, as with the safeguards off
@@ -954,5 +968,79 @@ def test_a_finer_ladder_keeps_the_controllers_factor():
 def test_ladder_span_is_as_documented():
     assert Ladder(0.04, 3.0).zetas[[0, -1]] == pytest.approx([0.04 / 3 ** 17, 0.04 * 3 ** 17])
     assert 0.04 * 3 ** 17 >= 0.04 * 1e8
-    small = Ladder(0.04, 1.1)
-    assert small.R == 60 and small.zetas[-1] == pytest.approx(0.04 * 1.1 ** 60)
+
+
+@pytest.mark.parametrize("kappa", [1.01, 1.05, 1.1, 1.36, 1.5, 2.0, 3.0, 10.0, 1e4])
+@pytest.mark.parametrize("steps", [1, 2, 4, 8])
+def test_ladder_spans_ten_to_the_eight_either_way_or_refuses(kappa, steps):
+    need = 2 * math.ceil(steps * 8 * math.log(10) / math.log(kappa)) + 1
+    if need > pcper.MAX_RUNGS:
+        with pytest.raises(ValueError, match=f"kappa={kappa} with ladder_steps={steps} needs {need} rungs"):
+            Ladder(0.04, kappa, steps)
+        return
+    ladder = Ladder(0.04, kappa, steps)
+    assert ladder.zetas[0] <= 0.04 * 1e-8 * (1 + 1e-12) and ladder.zetas[-1] >= 0.04 * 1e8 * (1 - 1e-12)
+    # a row 1e7 zeta_0 away is below the top: a window below the top rung leaves it out
+    buf = buffer_with(np.array([0.04, 0.04 * 1e7]), np.ones(2), zeta_target=0.04, kappa=kappa, ladder_steps=steps,
+                      min_window=0, clamp_zeta=False)
+    below = ladder.rung_at_least(0.04 * 1e7) - 1
+    assert buf.drift[1] == np.float32(0.04 * 1e7) and ladder.tabulated(below + 1) and buf.index.count(below, 2) == 1
+
+
+def test_controller_medians_leave_placeholder_rows_out():
+    # 50 rows measured at drift 1.0, then 50 new rows whose drift 0 is a placeholder
+    buf = buffer_with(np.ones(50), np.ones(50), capacity=100, zeta_target=0.5, clamp_zeta=False, min_window=0)
+    buf.add(**transitions(50, (3,), (1,), 2, kind="deterministic", mu=0.0))
+    before = buf.zeta
+    buf.update_radius()  # measured median 1.0 > 1.5 target: wider (with the zeros it would be 0.5: unchanged)
+    assert buf.stats()["median_drift"] == 1.0 and buf.zeta == pytest.approx(3 * before)
+    assert pcper.median_drift(np.zeros(5, np.float32), 10, None, np.zeros(5, bool)) != \
+        pcper.median_drift(np.zeros(5, np.float32), 10, None, np.zeros(5, bool))  # nan: nothing measured
+    c = buffer_with(np.full(50, 0.1), np.ones(50), capacity=100, controller="consistency", zeta_target=0.1,
+                    clamp_zeta=False, min_window=0)
+    c.add(**transitions(50, (3,), (1,), 2, kind="deterministic", mu=0.0))
+    c.rung = 1  # zeta 0.3: every row inside
+    assert c._window_median() == np.float32(0.1)  # the 50 placeholders inside the window are not counted
+
+
+def test_consistency_controller_reads_the_window_at_zeta():
+    drift = np.concatenate([np.full(50, 0.01), np.full(100, 0.1)])
+    buf = buffer_with(drift, np.ones(150), controller="consistency", zeta_target=0.04, clamp_zeta=False,
+                      min_window=0)
+    buf.rung = 0  # zeta 0.04: the window holds the 0.01 rows only, median 0.01 < 0.5 target
+    assert buf._window_median() == np.float32(0.01)
+    buf.update_radius()
+    assert buf.zeta == pytest.approx(0.12)  # widened; the window at 0.12 (median 0.1) would narrow it
+
+
+@pytest.mark.parametrize("per_update", [1, 3])
+def test_age_refresh_counts_every_row_added_since_the_last_pass(per_update):
+    buf = ReplayBuffer([3], [1], 2, 400, kind="deterministic", strategy="pcper", refresh_rows=0,
+                       refresh_every=4, seed=0)
+    policy = lambda agent, obs: dict(mu=np.zeros((len(obs), 1)))
+    rng, since = np.random.default_rng(0), 0
+    for step in range(60):
+        buf.add(**transitions(per_update, (3,), (1,), 2, kind="deterministic", rng=rng))
+        since += per_update
+        before = buf.drift_at[:buf.size].copy()
+        buf.n_updates += 1
+        buf.refresh_drift(policy)
+        if (step + 1) % 4:
+            assert (buf.drift_at[:buf.size] == before).all()
+            continue
+        age = buf.n_added - buf.added_at[:buf.size]  # 1 for the row just added
+        powers = 2 ** np.arange(12)
+        crossed = ((age[:, None] - since < powers) & (powers <= age[:, None])).any(axis=1)
+        np.testing.assert_array_equal(buf.drift_at[:buf.size] != before, crossed)
+        since = 0
+
+def test_fresh_drift_beyond_the_top_is_returned_as_cached():
+    far = np.array([0.01, 1e12, 1e12, 1e12])
+    buf = buffer_with(far, np.ones(4), zeta_target=0.04)
+    for _ in range(100):  # zeta climbs to the top rung, whose window holds every row
+        buf.update_radius()
+    buf.sample(4)
+    psi_new = [dict(mu=far.astype(np.float32)[:, None])]
+    fresh = buf.update(np.arange(4), psi_new=psi_new)
+    assert (fresh == buf.drift[:4]).all() and fresh.max() == buf.ladder.top
+    assert not (fresh > buf.zeta_eff).any() and buf.consistent(np.arange(4), psi_new).all()

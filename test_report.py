@@ -153,18 +153,38 @@ def test_words_follow_the_corrected_interval_and_five_seeds(tmp_path):
     assert "vs uniform: +10.00" in grid(tmp_path / "a", ours, theirs) and ": better" in grid(tmp_path / "b", ours, theirs)
     assert ": worse" in grid(tmp_path / "c", theirs, ours)
     four = grid(tmp_path / "d", ours[:4], theirs[:4])  # as clear, but four seeds a side
-    assert ": better" not in four and "no detectable difference (n = 4 vs 4)" in four
+    assert ": better" not in four and "too few seeds for an interval (n = 4 vs 4)" in four
+    assert "Welch" not in four.split("too few seeds")[0].split("- vs")[-1]
     noisy = grid(tmp_path / "e", [-10, -30, -12, -25, -11], [-20, -9, -22, -14, -21])
     assert "no detectable difference (n = 5 vs 5)" in noisy and ": better" not in noisy
     one = grid(tmp_path / "f", [-10], [-12])
-    assert "one seed on a side: no interval" in one and ": better" not in one
+    assert "too few seeds for an interval (n = 1 vs 1)" in one and ": better" not in one
 
 
 def test_verdict_at_its_boundaries():
-    assert report.verdict(1e-9, 1.0, 5, 5) == "better" and report.verdict(-1.0, -1e-9, 5, 7) == "worse"
-    assert report.verdict(0.0, 1.0, 5, 5) == "no detectable difference (n = 5 vs 5)"  # 0 is inside
-    assert report.verdict(-1.0, 0.0, 5, 5) == "no detectable difference (n = 5 vs 5)"
-    assert report.verdict(1.0, 2.0, 4, 9) == "no detectable difference (n = 4 vs 9)"  # too few seeds
+    assert report.verdict(0.3, 0.0499) == "better" and report.verdict(-0.3, 0.0499) == "worse"
+    assert report.verdict(0.3, 0.05) == "no detectable difference" == report.verdict(-5.0, 0.2)
+
+
+def below(ours, shape, p):
+    """shape - c, with c > 0 chosen so that Welch's two-sided p of ours against it is p (shape has
+    ours' mean)."""
+    from scipy import optimize, stats
+    c = optimize.brentq(lambda c: stats.ttest_ind(ours, shape - c, equal_var=False).pvalue - p, 1e-6, 100)
+    return shape - c
+
+
+def test_words_follow_holms_step_down_rule_not_each_interval_alone():
+    # 5 vs 5 seeds: raw p 0.0258 and 0.034. Holm: 2 x 0.0258 = 0.0516 >= 0.05 stops at the first step,
+    # so neither is rejected, although B's own interval (at 1 - 0.05 / 1) excludes 0
+    ours = np.array([0.0, 1.0, 2.0, 3.0, 4.0])
+    baselines = {"A": below(ours, ours.copy(), 0.0258), "B": below(ours, 2 + 1.1 * (ours - 2), 0.034)}
+    out = report.compare(ours, baselines, np.random.default_rng(0))
+    assert out["A"]["p"] == pytest.approx(0.0258) and out["B"]["p"] == pytest.approx(0.034)
+    assert out["B"]["low"] > 0 and out["A"]["p_holm"] == pytest.approx(0.0516) == out["B"]["p_holm"]
+    assert [out[b]["words"] for b in "AB"] == ["no detectable difference (n = 5 vs 5)"] * 2
+    alone = report.compare(ours, {"B": baselines["B"]}, np.random.default_rng(0))["B"]
+    assert alone["words"] == "better (n = 5 vs 5)"  # one comparison: Holm is the plain test
 
 
 def test_holm_levels_by_hand():
@@ -249,7 +269,8 @@ def test_every_windowed_configuration_is_compared_with_uniform_and_per(tmp_path)
     block = text.split("Each configuration with a consistency window")[1]
     assert "uniform -21.00 (n=3), per -19.00 (n=3)" in block
     assert "  - pcper quantile f=0.2: -15.00 (n=3)" in block
-    assert "vs uniform: +6.00" in block and "vs per: +4.00" in block and "P(pcper quantile f=0.2 > per)" in block
+    assert "vs uniform: +6.00, too few seeds for an interval (n = 3 vs 3)" in block and "vs per: +4.00" in block
+    assert "<br>IQM" not in text and "P(" not in block  # 3 seeds: no IQM, no interval
 
 
 def test_tradeoff_points_by_hand_and_the_figure_only_when_a_window_binds(tmp_path):
@@ -257,7 +278,7 @@ def test_tradeoff_points_by_hand_and_the_figure_only_when_a_window_binds(tmp_pat
     points = {p[0]: p for p in report.tradeoff_points(report.load_runs(tmp_path / "runs"), "spread")}
     name, fraction, value, (low, high), age, violation = points["pcper quantile f=0.2"]
     assert fraction == pytest.approx(0.2) and age == 10 and violation == pytest.approx(0.03)
-    assert value == pytest.approx(report.iqm(np.array([-12, -14, -19]))) and low <= value <= high
+    assert value == pytest.approx(np.mean([-12, -14, -19])) and np.isnan(low) and np.isnan(high)  # 3 seeds
     assert points["per"][1] == 1.0 and np.isnan(points["per"][5]) and points["per"][4] == 40
     out = report.write_report(str(tmp_path / "runs"), str(tmp_path / "out"))
     assert "tradeoff.png" in os.listdir(out)
@@ -285,8 +306,16 @@ def test_a_strategy_keeps_its_colour_in_both_figures(tmp_path, monkeypatch):
     report.plot_curves(runs, "spread", list(run.STRATEGIES), tmp_path / "a.png", "Fig. 2")
     report.plot_curves(runs, "spread", ["pcper", "pc", "per", "uniform"], tmp_path / "b.png", "Fig. 3")
     fig2, fig3 = colours
-    assert fig2["pcper (n=1)"] == fig3["pcper (n=1)"] and fig2["uniform (n=1)"] == fig3["uniform (n=1)"]
+    pcper = "pcper (paper's controller) (n=1)"
+    assert fig2[pcper] == fig3[pcper] and fig2["uniform (n=1)"] == fig3["uniform (n=1)"]
     assert len(set(fig2.values())) == 3
+
+
+def test_every_configuration_gets_a_colour_of_its_own():
+    names = list(run.STRATEGIES) + [f"pcper quantile f={f}" for f in (0.05, 0.1, 0.2, 0.3, 0.5, 0.7)] + [
+        "pcper consistency", "pc quantile f=0.2", "pcper zeta_target=2"]
+    colours = [report.colour(n, names) for n in names]
+    assert len(set(colours)) == len(names)
 
 
 def test_bad_final_fraction_is_one_line(capsys, tmp_path):
@@ -299,3 +328,42 @@ def test_report_of_an_empty_folder_says_so(tmp_path):
     proc = subprocess.run([sys.executable, os.path.join(HERE, "run.py"), "report", str(tmp_path)], cwd=HERE,
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and "no runs" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_the_strongest_baseline_is_chosen_inside_each_resample():
+    x = np.array([-20.0, -21.0, -19.0, -22.0, -18.0])
+    ours = x + 0.5
+    one = report.headline([(ours, {"a": x})], np.random.default_rng(0))
+    two = report.headline([(ours, {"a": x, "b": x[::-1].copy()})], np.random.default_rng(0))
+    assert one[0] == two[0]  # the point estimate: the same means
+    # the larger of two resampled baselines is higher on average: the interval moves down
+    assert two[1] < one[1] - 0.5 and two[2] < one[2]
+
+
+def test_a_damaged_progress_csv_is_named_as_damaged(tmp_path):
+    for seed in range(2):
+        fake_run(tmp_path, "spread", "pcper", seed, [-20, -15])
+    bad = fake_run(tmp_path, "spread", "uniform", 0, [-20, -15])
+    with open(bad / "progress.csv", "a") as f:
+        f.write("250,200,-14,-42,0.1,0.2,1.0,0.05,40,,7,8\n")
+    text = report.table_markdown(report.load_runs(tmp_path), random_dir=str(tmp_path / "none"))
+    assert "damaged: spread__uniform__0__x (line 6 has 12 fields, the header 10)" in text
+    assert "unfinished" not in text and "| uniform" not in text
+    header, separator = [line for line in text.splitlines() if line.startswith("|")][:2]
+    assert header.count("|") == separator.count("|")
+
+
+def test_iqm_is_the_mean_of_the_middle_half():
+    assert report.iqm(np.array([1.0, 2.0, 3.0, 4.0, 100.0, 200.0, 300.0, 400.0])) == pytest.approx(76.75)
+
+
+def test_welch_by_hand_with_unequal_sizes_and_variances():
+    a, b = np.array([1.0, 2.0, 4.0, 8.0, 9.0, 11.0]), np.array([0.0, 0.5, 0.2])
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    t = (a.mean() - b.mean()) / np.sqrt(va + vb)
+    dof = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))  # Welch-Satterthwaite
+    from scipy import stats
+    p, (low, high) = report.welch(a, b, 0.9)
+    assert p == pytest.approx(2 * stats.t.sf(abs(t), dof))
+    half = stats.t.ppf(0.95, dof) * np.sqrt(va + vb)
+    assert (low, high) == pytest.approx((a.mean() - b.mean() - half, a.mean() - b.mean() + half))

@@ -16,7 +16,7 @@ import pcper
 import run
 
 TINY = ("--learning-starts 40 --hidden 16 --batch-size 16 --buffer-size 2000 --eval-every 100 "
-        "--eval-episodes 1 --log-every 50 --checkpoint-every 100 --refresh-rows 32 --no-progress").split()
+        "--eval-episodes 1 --log-every 50 --checkpoint-every 100 --no-progress").split()
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
@@ -142,14 +142,15 @@ def test_ctrl_c_leaves_loadable_checkpoint_and_readable_csv(tmp_path):
     assert len(rows(run_dir)) > len(stopped)
 
 
-def make_run(tmp_path, *flags):
-    """A run.Run built as run.py builds one, trained for its --steps."""
+def make_run(tmp_path, *flags, trained=True):
+    """A run.Run built as run.py builds one, trained for its --steps (or not yet)."""
     parser = run.build_parser()
     args = parser.parse_args([*TINY, "--runs-dir", str(tmp_path), *flags])
     args.replay = args.replay[0]
     run.check_args(parser, args)
     r = run.Run(args, str(tmp_path))
-    r.train()
+    if trained:
+        r.train()
     return r
 
 
@@ -196,6 +197,25 @@ def test_window_fidelity_is_the_violation_rate_and_the_median_lag(seed):
         assert lag == pytest.approx(float(np.median(ratios)))
     else:
         assert np.isnan(lag)
+
+
+def test_a_row_on_the_radius_is_no_violation():
+    fresh = np.array([0.5, 0.5, 0.7], np.float32)
+    assert run.window_fidelity(fresh, fresh, float(np.float32(0.5)))[0] == pytest.approx(1 / 3)
+
+
+def test_violation_is_judged_against_the_widened_radius(tmp_path, monkeypatch):
+    seen = []
+    fidelity = run.window_fidelity
+
+    def spy(cached, fresh, zeta_eff):
+        seen.append((zeta_eff, r.buffer.zeta_eff, r.buffer.zeta))
+        return fidelity(cached, fresh, zeta_eff)
+    monkeypatch.setattr(run, "window_fidelity", spy)
+    r = make_run(tmp_path, "--steps", "80", "--zeta-target", "1e-6", "--no-clamp", trained=False)
+    r.train()
+    assert seen and all(arg == eff for arg, eff, _ in seen)
+    assert any(eff != zeta for _, eff, zeta in seen)  # min_window widened the window: the radii differ
 
 
 @pytest.mark.parametrize("replay, refreshes", [("uniform", False), ("per", False), ("is", False),
@@ -465,3 +485,70 @@ def test_evaluation_defaults_are_per_task():
         assert (args.eval_every, args.eval_episodes) == (every, episodes)
     args = checked("--eval-every", "7", "--eval-episodes", "3")
     assert (args.eval_every, args.eval_episodes) == (7, 3)
+
+
+# --- what a new user types: each refusal is one line, before anything starts ---------------------
+
+@pytest.mark.parametrize("flags, message", [
+    (["--ray", "--steps", "160"], "--ray runs a grid's runs as Ray tasks; a single run has none"),
+    (["--workers", "2"], "--workers sets how many of a grid's runs go at once"),
+    (["--seed", "7", "--seeds", "2"], "--seed and --seeds: give one seed"),
+    (["--window-frac", "0.3"], "--window-frac applies to --controller quantile with pc or pcper only"),
+    (["--controller", "quantile", "--replay", "per"], "--controller applies to pc and pcper only"),
+    (["--replay", "uniform,per", "--seeds", "2", "--no-clamp"], "--no-clamp applies to pc and pcper only; these runs"),
+    (["--algo", "matd3", "--alpha", "0.5"], "--alpha applies to --algo masac only"),
+    (["--replay", "uniform", "--per-alpha", "0.5"], "--per-alpha applies to per and pcper only"),
+    (["--replay", "pcper,"], "argument --replay: invalid choice: 'pcper,'"),
+    (["--seeds", "1,1"], "argument --seeds: seed 1 is repeated in '1,1'"),
+])
+def test_a_flag_the_run_would_ignore_is_refused(tmp_path, capsys, flags, message):
+    assert message in fails(capsys, [*TINY, "--runs-dir", str(tmp_path / "runs"), "--steps", "60", *flags])
+    assert not (tmp_path / "runs").exists()
+
+
+def test_runs_dir_naming_a_file_is_one_line(tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    assert "--runs-dir" in fails(capsys, [*TINY, "--runs-dir", str(tmp_path / "file"), "--steps", "60"])
+
+
+def test_a_grid_gives_each_flag_to_the_runs_that_read_it(tmp_path):
+    run.main([*TINY, "--runs-dir", str(tmp_path), "--steps", "60", "--replay", "uniform,pcper", "--seeds", "1",
+              "--controller", "quantile", "--window-frac", "0.3", "--no-clamp"])
+    configs = {json.loads(p.read_text())["replay"]: json.loads(p.read_text()) for p in tmp_path.glob("*/config.json")}
+    assert (configs["pcper"]["controller"], configs["pcper"]["window_frac"], configs["pcper"]["clamp_zeta"]) == \
+        ("quantile", 0.3, False)
+    assert (configs["uniform"]["controller"], configs["uniform"]["clamp_zeta"]) == ("paper", True)
+    assert run.same_experiment({**configs["uniform"], "refresh_rows": 256}, configs["uniform"])  # not read
+    assert not run.same_experiment({**configs["pcper"], "refresh_rows": 256}, configs["pcper"])
+
+
+def test_ray_never_takes_a_flag_for_its_address():
+    assert run.ray_address_apart(["--ray", "--steps", "160"]) == ["--ray=local", "--steps", "160"]
+    assert run.ray_address_apart(["--steps", "1", "--ray"]) == ["--steps", "1", "--ray=local"]
+    assert run.ray_address_apart(["--ray", "ray://head:10001"]) == ["--ray", "ray://head:10001"]
+
+
+def test_random_and_report_keep_a_result_unless_told(tmp_path, capsys):
+    out = tmp_path / "random"
+    run.main(["random", "--env", "spread", "--episodes", "2", "--out", str(out)])
+    before = (out / "spread.json").read_text()
+    capsys.readouterr()
+    assert "exists already" in fails(capsys, ["random", "--env", "spread", "--episodes", "3", "--out", str(out)])
+    assert (out / "spread.json").read_text() == before
+    run.main(["random", "--env", "spread", "--episodes", "3", "--out", str(out), "--overwrite"])
+    assert json.loads((out / "spread.json").read_text())["episodes"] == 3
+    runs = tmp_path / "runs"
+    train(runs, "--steps", "60")
+    run.main(["report", str(runs), "--out", str(tmp_path / "rep")])
+    capsys.readouterr()
+    assert "holds a report already" in fails(capsys, ["report", str(runs), "--out", str(tmp_path / "rep")])
+    run.main(["report", str(runs), "--out", str(tmp_path / "rep"), "--overwrite"])
+
+
+@pytest.mark.parametrize("command", ["report", "random", "evaluate"])
+def test_subcommand_help_is_whole(command, capsys):
+    with pytest.raises(SystemExit):
+        run.main([command, "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    description = text.split("positional arguments:")[0].split("options:")[0].split("]")[-1]
+    assert description.rstrip().endswith(".") and len(description) > 60, description
