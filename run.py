@@ -288,7 +288,8 @@ USED_BY = {
 
 def unread(settings):
     """The flags of USED_BY that a run with these settings (a Namespace, or config.json's dict) ignores."""
-    settings = argparse.Namespace(**settings) if isinstance(settings, dict) else settings
+    # a config.json from before the controllers were added ran Algorithm 1's
+    settings = argparse.Namespace(**{"controller": "paper", **settings}) if isinstance(settings, dict) else settings
     return {flag for flag, (_, reads) in USED_BY.items() if not reads(settings)}
 
 

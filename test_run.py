@@ -552,3 +552,12 @@ def test_subcommand_help_is_whole(command, capsys):
     text = " ".join(capsys.readouterr().out.split())
     description = text.split("positional arguments:")[0].split("options:")[0].split("]")[-1]
     assert description.rstrip().endswith(".") and len(description) > 60, description
+
+
+def test_every_committed_config_can_be_matched_by_a_grid():
+    import glob
+    paths = glob.glob(os.path.join(HERE, "results", "*", "runs", "*", "config.json"))
+    assert paths
+    for path in paths:
+        config = run.read_config(path)
+        assert run.same_experiment(config, config), path
