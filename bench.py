@@ -255,13 +255,15 @@ def bench_masac(iters, hidden):
 
 # --- Section IV.C: what each strategy costs a training run ----------------------------------
 
-def make_run(strategy, agents, rows, hidden, refresh_rows=None, refresh_every=None):
+def make_run(strategy, agents, rows, hidden, refresh_rows=None, refresh_every=None, threads=1):
     """A run.Run on Simple Spread with `agents` agents and the paper's settings, learning from step 1,
-    its buffer filled to `rows` rows. It never evaluates, logs or checkpoints."""
+    its buffer filled to `rows` rows, on `threads` torch threads (None: run.py's default). It never
+    evaluates, logs or checkpoints."""
     never = str(10 ** 12)
     parser = run.build_parser()
     refresh = [] if refresh_rows is None else ["--refresh-rows", str(refresh_rows)]  # None: run.py's default
     refresh += [] if refresh_every is None else ["--refresh-every", str(refresh_every)]
+    refresh += [] if threads is None else ["--threads", str(threads)]
     args = parser.parse_args(["--env", "spread", "--env-option", f"N={agents}", "--replay", strategy,
                               "--buffer-size", str(rows), "--hidden", str(hidden), *refresh,
                               "--steps", never, "--eval-every", never,
@@ -473,6 +475,34 @@ def bench_end_to_end(rows, steps, rounds, hidden):
     return lines
 
 
+def bench_threads(rows, steps, rounds, hidden):
+    """A lone run's steps per second on one torch thread against run.py's default (every core it may
+    use, up to THREAD_CAP), rounds alternating; torch's thread count is per process, so each round
+    sets its run's."""
+    runs = {"--threads 1": make_run("pcper", 3, rows, hidden, threads=1),
+            "default": make_run("pcper", 3, rows, hidden, threads=None)}
+    seconds = {name: [] for name in runs}
+    for _ in range(rounds):
+        for name, r in runs.items():
+            torch.set_num_threads(r.args.threads)
+            r.args.stop_at = r.step + steps
+            start = time.perf_counter()
+            r.train()
+            seconds[name].append(time.perf_counter() - start)
+    rate = {name: steps / float(np.median(t)) for name, t in seconds.items()}
+    lines = [f"## A lone run's threads: Simple Spread, MASAC + pcper, {rows:.0e} rows, {os.cpu_count()} cores",
+             "",
+             f"{rounds} alternating rounds of {steps} learning steps each (act, env step, add, update, refresh); "
+             "steps/s from the median round:",
+             "",
+             "| | threads | steps/s | x --threads 1 |",
+             "|---|---:|---:|---:|"]
+    lines += [f"| {name} | {runs[name].args.threads} | {rate[name]:.1f} | {rate[name] / rate['--threads 1']:.3f} |"
+              for name in runs]
+    print("\n" + "\n".join(lines), flush=True)
+    return lines
+
+
 def plot_overhead(curves, path):
     import matplotlib
     matplotlib.use("Agg")
@@ -602,7 +632,8 @@ def main():
     parser.add_argument("--iters", type=int, default=3000, help="timed iterations per replay case")
     parser.add_argument("--out", default=None, help="where cost.md and cost.png go (default: results; "
                         "none with --quick)")
-    parser.add_argument("--only", choices=["replay", "masac", "cost", "share", "flat", "fidelity", "checkpoint"],
+    parser.add_argument("--only", choices=["replay", "masac", "cost", "share", "flat", "fidelity", "checkpoint",
+                                           "threads"],
                         default=None,
                         help="run one section")
     args = parser.parse_args()
@@ -624,6 +655,8 @@ def main():
         if out:
             write_section(os.path.join(out, "cost.md"), lines)
             print(f"updated that section of {out}/cost.md")
+    if args.only in (None, "threads"):
+        bench_threads(*((2_000, 20, 2, 64) if args.quick else (10_000, 300, 7, 256)))
     if args.only in (None, "checkpoint"):
         bench_checkpoint(*(([100, 10_000], 100_000, 1) if args.quick else ([100, 100_000, 1_000_000], 5_000_000, 3)))
 

@@ -48,6 +48,10 @@ RESUME_FLAGS = ("--steps", "--stop-at", "--checkpoint-minutes", "--no-progress")
 # measured (spread, hopper: results/README.md); the other tasks keep 10 episodes every 5000 steps
 EVALUATION = {"spread": (1000, 100), "multiwalker": (5000, 10), "halfcheetah": (5000, 10), "hopper": (5000, 10),
               "pusher": (5000, 10)}
+# a single run's default torch threads: every core it may use, up to this many. On 2 cores the
+# MASAC update runs 0.64x as long on 2 threads as on 1; by Amdahl's law that leaves 0.46x at 4 and
+# 0.37x at 8: little beyond a few threads at these matrix sizes
+THREAD_CAP = 4
 BUDGETS = {"spread": 400_000, "multiwalker": 300_000, "halfcheetah": 400_000, "hopper": 400_000, "pusher": 300_000}
 
 
@@ -212,7 +216,8 @@ def build_parser():
     a("--strict-window", action="store_true",
       help="drop batch rows whose fresh drift is above zeta_eff (Definition 1 exactly); logs the fraction dropped")
     a("--device", default="cpu", help="torch device: cpu, or cuda (cuda:N) when present")
-    a("--threads", type=positive(int), default=1, help="torch CPU threads")
+    a("--threads", type=positive(int), default=None,
+      help=f"torch CPU threads (default: a single run every core it may use, at most {THREAD_CAP}; a grid 1 per worker)")
     a("--runs-dir", default="runs", help="where run folders go")
     a("--resume", metavar="RUN_DIR", default=None,
       help="continue the run in RUN_DIR from its checkpoint (or start it over there if it has none); "
@@ -259,6 +264,8 @@ def check_args(parser, args):
                      "the first update would sample more rows than are stored")
     if args.steps is None:
         args.steps = BUDGETS[args.env]
+    if args.threads is None:
+        args.threads = min(len(os.sched_getaffinity(0)), THREAD_CAP)
     every, episodes = EVALUATION[args.env]
     args.eval_every = every if args.eval_every is None else args.eval_every
     args.eval_episodes = episodes if args.eval_episodes is None else args.eval_episodes
@@ -315,6 +322,10 @@ def check_launch(parser, args, argv):
     if not grid and "--workers" in given:
         parser.error("--workers sets how many of a grid's runs go at once; a single run has one: give --seeds "
                      "or several --replay strategies, or leave --workers out")
+    cores = len(os.sched_getaffinity(0))
+    if grid and not args.ray and args.workers * (args.threads or 1) > cores:
+        parser.error(f"--workers {args.workers} x --threads {args.threads or 1} is more than the {cores} cores "
+                     "this process may use")
     if os.path.exists(args.runs_dir) and not os.path.isdir(args.runs_dir):
         parser.error(f"--runs-dir {args.runs_dir}: is a file, not a folder")
     return given
@@ -871,6 +882,9 @@ def run_grid(parser, args, argv):
     jobs, checked = [], []
     base = strip_flags(argv, ("--replay", "--seeds", "--seed", "--workers", "--ray", "--runs-dir"), switches(parser))
     base += ["--runs-dir", args.runs_dir]
+    if args.threads is None:  # a grid fills the cores with one process per worker, not threads
+        args.threads = 1
+        base += ["--threads", "1"]
     planned = []
     for replay in args.replay:
         for seed in (args.seeds if args.seeds is not None else [args.seed]):
@@ -893,9 +907,6 @@ def run_grid(parser, args, argv):
             continue
         jobs.append(["--resume", existing, "--steps", str(job_args.steps),
                      "--checkpoint-minutes", str(job_args.checkpoint_minutes)] if existing else job)
-    if args.workers * args.threads > (os.cpu_count() or 1):
-        print(f"warning: {args.workers} workers x {args.threads} threads exceed the {os.cpu_count()} cores",
-              file=sys.stderr)
     where = f"on Ray ({args.ray})" if args.ray else f"{args.workers} at a time"
     print(f"grid: {len(jobs)} run(s) to do, {where}", file=sys.stderr)
     commands = [[sys.executable, os.path.abspath(__file__), *job, "--no-progress"] for job in jobs]
