@@ -16,6 +16,7 @@ the last checkpoint left the run.
 """
 
 import argparse
+import contextlib
 import csv
 import json
 import math
@@ -522,7 +523,8 @@ class Run:
         while self.step < stop and not self.stop_requested:
             # --- act, and store what the policy did with the snapshot psi of the policy that did it;
             # before learning starts that is the initial actors (the README's "Departures")
-            actions, psi = learner.act(self.obs)
+            with one_thread():  # batch 1: more threads only add their start-up
+                actions, psi = learner.act(self.obs)
             next_obs, next_state, rew, terminated, truncated = self.env.step(actions)
             # next_obs is the real final observation when the episode ends, truncated or not
             buf.add(self.obs, actions, rew, next_obs, self.state, next_state, terminated, psi)
@@ -543,7 +545,8 @@ class Run:
             # a row follows every evaluation too, so that none is overwritten before it is logged
             evaluated = self.step % args.eval_every == 0 or self.step == args.steps
             if evaluated:
-                self.last_eval = (self.step, *evaluate(learner, self.eval_env, args.seed, args.eval_episodes))
+                with one_thread():
+                    self.last_eval = (self.step, *evaluate(learner, self.eval_env, args.seed, args.eval_episodes))
             if evaluated or self.step % args.log_every == 0:
                 elapsed = time.perf_counter() - clock
                 self.log_row(elapsed, self.step - clock_step)
@@ -645,6 +648,19 @@ class Run:
         if self.buffer.windowed:
             text += f" zeta {s['zeta']:.3g} window {s['window_frac']:.2f}"
         return text
+
+
+@contextlib.contextmanager
+def one_thread():
+    """torch on one thread inside the block, as many as before after it."""
+    threads = torch.get_num_threads()
+    if threads > 1:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        if threads > 1:
+            torch.set_num_threads(threads)
 
 
 def window_fidelity(cached, fresh, zeta_eff):

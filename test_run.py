@@ -16,7 +16,7 @@ import pcper
 import run
 
 TINY = ("--learning-starts 40 --hidden 16 --batch-size 16 --buffer-size 2000 --eval-every 100 "
-        "--eval-episodes 1 --log-every 50 --checkpoint-every 100 --no-progress").split()
+        "--eval-episodes 1 --log-every 50 --checkpoint-every 100 --threads 1 --no-progress").split()
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
@@ -566,10 +566,11 @@ def test_every_committed_config_can_be_matched_by_a_grid():
 # --- threads ------------------------------------------------------------------------------------
 
 def test_a_lone_run_takes_the_cores_and_a_grids_workers_one_thread(tmp_path):
-    lone = train(tmp_path / "lone", "--steps", "60")
+    defaults = run.strip_flags(TINY, ["--threads"])
+    lone = run.main([*defaults, "--runs-dir", str(tmp_path / "lone"), "--steps", "60"])
     expected = min(len(os.sched_getaffinity(0)), run.THREAD_CAP)
     assert json.loads(open(os.path.join(lone, "config.json")).read())["threads"] == expected
-    run.main([*TINY, "--runs-dir", str(tmp_path / "grid"), "--steps", "60", "--replay", "uniform", "--seeds", "2"])
+    run.main([*defaults, "--runs-dir", str(tmp_path / "grid"), "--steps", "60", "--replay", "uniform", "--seeds", "2"])
     assert [json.loads(p.read_text())["threads"] for p in (tmp_path / "grid").glob("*/config.json")] == [1, 1]
 
 
@@ -580,5 +581,5 @@ def test_workers_times_threads_above_the_cores_is_refused(tmp_path, capsys):
 
 
 def test_two_threads_give_the_same_progress_csv_for_the_same_seed(tmp_path):
-    a, b = (train(tmp_path / k, "--steps", "120", "--threads", "2") for k in "ab")
+    a, b = (run.main([*TINY, "--runs-dir", str(tmp_path / k), "--steps", "120", "--threads", "2"]) for k in "ab")
     assert open(os.path.join(a, "progress.csv")).read() == open(os.path.join(b, "progress.csv")).read()
