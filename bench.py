@@ -162,6 +162,81 @@ def bench_flat(sizes, iters, rounds=5):
     return lines
 
 
+# --- one agent: a training step's buffer calls against a plain NumPy ring buffer ----------------
+
+class PlainRing:
+    """The reference: a plain NumPy ring buffer of (obs, act, rew, next_obs, done), uniform sample."""
+
+    def __init__(self, capacity, obs_dim, act_dim, seed=0):
+        self.obs, self.next_obs = np.zeros((capacity, obs_dim), np.float32), np.zeros((capacity, obs_dim), np.float32)
+        self.act, self.rew = np.zeros((capacity, act_dim), np.float32), np.zeros(capacity, np.float32)
+        self.done, self.capacity, self.ptr, self.size = np.zeros(capacity, np.float32), capacity, 0, 0
+        self.rng = np.random.default_rng(seed)
+
+    def add(self, obs, act, rew, next_obs, done):
+        i = self.ptr
+        self.obs[i], self.act[i], self.rew[i], self.next_obs[i], self.done[i] = obs, act, rew, next_obs, done
+        self.ptr, self.size = (i + 1) % self.capacity, min(self.size + 1, self.capacity)
+
+    def sample(self, batch_size):
+        i = self.rng.integers(0, self.size, batch_size)
+        return self.obs[i], self.act[i], self.rew[i], self.next_obs[i], self.done[i]
+
+
+def one_agent_step_cases(rows, obs_dim=3, act_dim=1):
+    """{name: step()} for a Pendulum-shaped agent: each step adds one row and does what a learner's
+    update does with the buffer (uniform sample for the plain ring; for pcper.py, update_radius,
+    sample, update with TD error and psi_new, refresh_drift, as the README says for every strategy)."""
+    rng = np.random.default_rng(0)
+    row = lambda: (rng.standard_normal(obs_dim).astype(np.float32), np.tanh(rng.standard_normal(act_dim)).astype(np.float32),
+                   float(rng.standard_normal()), rng.standard_normal(obs_dim).astype(np.float32))
+    psi = lambda m: dict(mean=np.zeros((m, act_dim), np.float32), log_std=np.full((m, act_dim), -0.5, np.float32))
+    plain = PlainRing(rows, obs_dim, act_dim)
+    for _ in range(rows):
+        plain.add(*row(), False)
+
+    def plain_step():
+        plain.add(*row(), False)
+        plain.sample(BATCH)
+    cases = {"plain NumPy ring": plain_step}
+    for strategy in ("uniform", "per", "pcper"):
+        buf = ReplayBuffer(obs_dim, act_dim, None, rows, strategy=strategy, seed=0)
+        f = lambda *shape: rng.standard_normal((rows, *shape)).astype(np.float32)
+        buf.add(f(obs_dim), np.tanh(f(act_dim)), f(), f(obs_dim), terminated=np.zeros(rows, bool),
+                psi=dict(mean=f(act_dim), log_std=f(act_dim) * 0.1 - 1, u=f(act_dim)))
+
+        def step(buf=buf):
+            o, a, r, o2 = row()
+            buf.add(o, a, r, o2, terminated=False, psi=dict(mean=a, log_std=np.zeros(act_dim, np.float32), u=a))
+            buf.update_radius()
+            batch = buf.sample(BATCH)
+            buf.update(batch.idx, td_error=np.abs(batch.rew), psi_new=psi(BATCH))
+            buf.refresh_drift(lambda obs: psi(len(obs)))
+        cases[f"pcper.py {strategy}"] = step
+    return cases
+
+
+def bench_one_agent(rows, iters, rounds):
+    """A training step's buffer calls per case, the cases taking turns `rounds` times, median per
+    call; the ratio to the plain ring buffer measured in the same run."""
+    cases = one_agent_step_cases(rows)
+    times = {name: [] for name in cases}
+    for _ in range(rounds):
+        for name, step in cases.items():
+            for _ in range(iters):
+                start = time.perf_counter()
+                step()
+                times[name].append(time.perf_counter() - start)
+    med = {name: float(np.median(t)) for name, t in times.items()}
+    base = med["plain NumPy ring"]
+    lines = [f"## One agent: a training step's buffer calls, {rows:.0e} rows, batch {BATCH}", "",
+             f"Pendulum-shaped (obs 3, act 1, no state), {rounds} rounds of {iters} steps per case taking turns; "
+             "median per step:", "", "| buffer | per step | x plain |", "|---|---:|---:|"]
+    lines += [f"| {name} | {1e6 * t:.0f} µs | {t / base:.2f} |" for name, t in med.items()]
+    print("\n" + "\n".join(lines), flush=True)
+    return lines
+
+
 # --- MASAC: the stacked learner against one module per network --------------------------------
 
 def update_flops(obs_dims, act_dims, state_dim, hidden, batch):
@@ -633,7 +708,7 @@ def main():
     parser.add_argument("--out", default=None, help="where cost.md and cost.png go (default: results; "
                         "none with --quick)")
     parser.add_argument("--only", choices=["replay", "masac", "cost", "share", "flat", "fidelity", "checkpoint",
-                                           "threads"],
+                                           "threads", "one-agent"],
                         default=None,
                         help="run one section")
     args = parser.parse_args()
@@ -655,6 +730,8 @@ def main():
         if out:
             write_section(os.path.join(out, "cost.md"), lines)
             print(f"updated that section of {out}/cost.md")
+    if args.only in (None, "one-agent"):
+        bench_one_agent(*((2_000, 20, 2) if args.quick else (100_000, 400, 7)))
     if args.only in (None, "threads"):
         bench_threads(*((2_000, 20, 2, 64) if args.quick else (10_000, 300, 7, 256)))
     if args.only in (None, "checkpoint"):

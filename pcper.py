@@ -608,10 +608,11 @@ INDEXES = {"flat": FlatIndex, "ladder": LadderIndex}
 class Batch:
     """A sampled minibatch. Per-agent lists hold (B, dim_i) float32 arrays.
 
-    rew: (B, N); state, next_state: (B, state_dim); terminated: (B,) (1.0 = terminal; truncation is
-    never stored as terminal); psi: per agent a dict of (B, A_i) arrays, the snapshot recorded when
-    the row was collected; idx: (B,) row indices for update; weights: (B,) loss weights (ones
-    unless PER weights are on).
+    rew: (B, N); state, next_state: (B, state_dim), None without a state; terminated: (B,) (1.0 =
+    terminal; truncation is never stored as terminal); psi: per agent a dict of (B, A_i) arrays, the
+    snapshot recorded when the row was collected; idx: (B,) row indices for update; weights: (B,)
+    loss weights (ones unless PER weights are on). One agent (sizes given as ints): obs, act,
+    next_obs are (B, dim) arrays, rew (B,) and psi one dict.
     """
     obs: list
     act: list
@@ -631,12 +632,25 @@ def _check_int(name, value, low):
     return int(value)
 
 
-def _check_settings(strategy, kind, obs_dims, act_dims, zeta_target, kappa, alpha, eps, beta0, refresh_rows, index):
+def _agent_sizes(name, dims):
+    """obs_dims or act_dims as a list of ints >= 1: one int (one agent) or a list of them."""
+    if isinstance(dims, (int, np.integer)) and not isinstance(dims, bool):
+        dims = [dims]
+    if not isinstance(dims, (list, tuple)) or not all(
+            isinstance(d, (int, np.integer)) and not isinstance(d, bool) and d >= 1 for d in dims):
+        raise ValueError(f"{name} must be an int >= 1 (one agent) or a list of them (one per agent); got {dims!r}")
+    return [int(d) for d in dims]
+
+
+def _check_settings(strategy, kind, obs_dims, act_dims, zeta_target, kappa, alpha, eps, beta0, refresh_rows, index,
+                    controller, window_frac):
     """ReplayBuffer's settings that are not plain counts; a ValueError names the first bad one."""
     for name, value, allowed in (("strategy", strategy, STRATEGIES), ("kind", kind, POLICY_KINDS),
-                                 ("index", index, INDEXES)):
+                                 ("index", index, INDEXES), ("controller", controller, CONTROLLERS)):
         if value not in allowed:
             raise ValueError(f"{name} must be one of {list(allowed)}; got {value!r}")
+    if not (isinstance(window_frac, (int, float)) and 0 < window_frac <= 1):
+        raise ValueError(f"window_frac must be in (0, 1]; got {window_frac!r}")
     if len(obs_dims) != len(act_dims) or not len(obs_dims):
         raise ValueError(f"obs_dims and act_dims must list the same N >= 1 agents; "
                          f"got {len(obs_dims)} and {len(act_dims)}")
@@ -665,8 +679,8 @@ def _layout(obs_dims, act_dims, state_dim, kind):
     n = len(obs_dims)
     per_agent = {"obs": obs_dims, "next_obs": obs_dims, "act": act_dims}
     per_agent.update({key: act_dims for key in POLICY_KINDS[kind][0]})
-    widths = dict(obs=sum(obs_dims), next_obs=sum(obs_dims), act=sum(act_dims), rew=n, state=state_dim,
-                  next_state=state_dim, terminated=1)
+    widths = dict(obs=sum(obs_dims), next_obs=sum(obs_dims), act=sum(act_dims), rew=n, state=state_dim or 0,
+                  next_state=state_dim or 0, terminated=1)
     widths.update({key: sum(act_dims) for key in POLICY_KINDS[kind][0]})
     field, start = {}, 0
     for name, width in widths.items():
@@ -679,9 +693,16 @@ def _layout(obs_dims, act_dims, state_dim, kind):
     return field, agents, start
 
 
+def _array(name, x):
+    """x as a NumPy array; a tensor that still carries a graph is refused by name, not by torch."""
+    if getattr(x, "requires_grad", False):
+        raise ValueError(f"{name} is a tensor that requires grad: pass it .detach() (the buffer stores values)")
+    return np.asarray(x)
+
+
 def _rows(name, x, width, n):
     """x as an (n, width) array, its shape checked; one row may come as (width,)."""
-    a = np.asarray(x)
+    a = _array(name, x)
     if a.shape != (n, width) and not (n == 1 and a.shape == (width,)):
         raise ValueError(f"{name} must have shape ({n}, {width}); got {a.shape}")
     return a.reshape(n, width)
@@ -725,15 +746,18 @@ def _drift_side_by_side(old, columns, new, kind, act_starts):
 def _pack(field, obs_dims, act_dims, state_dim, kind, t):
     """Transitions t (add's arguments, by name) checked and packed into float32 records
     (n, record width)."""
-    state = np.asarray(t["state"])
-    n = {1: 1, 2: state.shape[0] if state.ndim == 2 else 0}.get(state.ndim, 0)
+    term = _array("terminated", t["terminated"])
+    if term.ndim > 1 or not ((term == 0) | (term == 1)).all():
+        raise ValueError(f"terminated must be a boolean (0/1) or (n,) of them; got {term!r:.80}")
+    n = 1 if term.ndim == 0 else len(term)
     if n < 1:
-        raise ValueError(f"state must have shape (state_dim,) or (n, state_dim); got {state.shape}")
-    term = np.asarray(t["terminated"])
-    if term.size != n or term.ndim > 1 or not ((term == 0) | (term == 1)).all():
-        raise ValueError(f"terminated must be {n} booleans (0/1); got {term!r:.80}")
-    parts = {name: [_rows(name, t[name], size, n)]
-             for name, size in (("state", state_dim), ("next_state", state_dim), ("rew", len(obs_dims)))}
+        raise ValueError("add needs at least one transition; terminated is empty")
+    sizes = (("rew", len(obs_dims)),) + ((("state", state_dim), ("next_state", state_dim)) if state_dim else ())
+    for name in ("state", "next_state"):
+        if not state_dim and t[name] is not None:
+            raise ValueError(f"{name} must be None: this buffer was made with state_dim=None (no state)")
+    parts = {name: [_rows(name, t[name], size, n)] for name, size in sizes}
+    parts.update({name: [] for name in ("state", "next_state") if not state_dim})
     parts["terminated"] = [term.reshape(n, 1)]
     parts.update({name: _per_agent(name, t[name], dims, n)
                   for name, dims in (("obs", obs_dims), ("next_obs", obs_dims), ("act", act_dims))})
@@ -747,7 +771,40 @@ def _pack(field, obs_dims, act_dims, state_dim, kind, t):
     if not np.isfinite(row).all():
         bad = next(name for name, cols in field.items() if not np.isfinite(row[:, cols]).all())
         raise ValueError(f"{'psi[.][' + repr(bad) + ']' if bad in POLICY_KINDS[kind][0] else bad} contains NaN or inf")
+    act = row[:, field["act"]]
+    if act.min() < -1 or act.max() > 1:
+        raise ValueError(f"act must lie in [-1, 1], the actor's range (rescale to the env's box outside the "
+                         f"buffer); got values in [{act.min():.3g}, {act.max():.3g}]")
     return row
+
+
+def _refresh_call(psi_fn, joint, single, n_agents):
+    """refresh_drift's psi_fn as obs (per-agent list) -> what update takes as psi_new (a per-agent
+    list of psi dicts, or one dict for a one-agent buffer), its output checked, so that a wrong
+    function is named as refresh_drift's psi_fn."""
+    params = inspect.signature(psi_fn).parameters.values()
+    takes = sum(p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) for p in params)
+    varargs = any(p.kind == p.VAR_POSITIONAL for p in params)
+    wanted = 1 if (single or joint) else 2
+    if not varargs and takes != wanted:
+        forms = ("psi_fn(obs) for one agent" if single else
+                 "psi_fn(per-agent list of obs) with joint=True, or psi_fn(agent, obs) without")
+        raise ValueError(f"refresh_drift: psi_fn takes {takes} argument(s); it must be {forms}")
+
+    def returned(out, what):
+        if single or not joint:
+            if not isinstance(out, dict):
+                raise ValueError(f"refresh_drift: psi_fn{what} must return a psi dict; got {type(out).__name__}")
+            return out
+        if not isinstance(out, (list, tuple)) or len(out) != n_agents:
+            raise ValueError(f"refresh_drift: psi_fn(obs) with joint=True must return a list of {n_agents} "
+                             f"per-agent psi dicts; got {type(out).__name__}")
+        return out
+    if single:  # one dict, as update takes it from a one-agent buffer
+        return lambda obs: returned(psi_fn(obs[0]), "(obs)")
+    if joint:
+        return lambda obs: returned(psi_fn(obs), "")
+    return lambda obs: [returned(psi_fn(i, o), "(agent, obs)") for i, o in enumerate(obs)]
 
 
 def _check_idx(idx, size):
@@ -793,15 +850,15 @@ class ReplayBuffer:
                  min_window=None, clamp_zeta=True, refresh_rows=32, refresh_every=32, median_rows=4096,
                  index="ladder", controller="paper", window_frac=0.25, age_refresh=True, ladder_steps=1,
                  seed=None):
-        _check_settings(strategy, kind, obs_dims, act_dims, zeta_target, kappa, alpha, eps, beta0, refresh_rows, index)
-        if controller not in CONTROLLERS or not (isinstance(window_frac, (int, float)) and 0 < window_frac <= 1):
-            raise ValueError(f"controller must be one of {list(CONTROLLERS)} and window_frac in (0, 1]; "
-                             f"got {controller!r}, {window_frac!r}")
+        # one agent given as ints: plain arrays in and out, no per-agent lists (see _one_agent)
+        self.single = isinstance(obs_dims, (int, np.integer)) and isinstance(act_dims, (int, np.integer))
+        obs_dims, act_dims = _agent_sizes("obs_dims", obs_dims), _agent_sizes("act_dims", act_dims)
+        _check_settings(strategy, kind, obs_dims, act_dims, zeta_target, kappa, alpha, eps, beta0, refresh_rows, index,
+                        controller, window_frac)
         self.controller, self.window_frac, self.age_refresh = controller, float(window_frac), bool(age_refresh)
         self.ladder_steps = _check_int("ladder_steps", ladder_steps, 1)
-        self.obs_dims = [_check_int("obs_dims[i]", d, 1) for d in obs_dims]
-        self.act_dims = [_check_int("act_dims[i]", d, 1) for d in act_dims]
-        self.state_dim = _check_int("state_dim", state_dim, 1)
+        self.obs_dims, self.act_dims = obs_dims, act_dims
+        self.state_dim = None if state_dim is None else _check_int("state_dim (or None: no state)", state_dim, 1)
         self.capacity = _check_int("capacity", capacity, 1)
         self.kind, self.strategy, self.index_kind = kind, strategy, index
         self.prioritized = STRATEGIES[strategy]["prioritized"]
@@ -869,15 +926,21 @@ class ReplayBuffer:
 
     # --- writing --------------------------------------------------------------------------------
 
-    def add(self, obs, act, rew, next_obs, state, next_state, terminated, psi):
+    def add(self, obs, act, rew, next_obs, state=None, next_state=None, terminated=False, psi=None):
         """Store one transition or a batch of n.
 
-        obs, next_obs: per-agent lists of (n, obs_dim_i) (or (obs_dim_i,) for one transition);
-        act: per-agent (n, act_dim_i) in [-1, 1]; rew: (n, N); state, next_state: (n, state_dim);
-        terminated: (n,) bool; psi: per-agent dicts of (n, act_dim_i), the policy that acted.
-        Everything is checked before anything is written. New rows get drift 0 and the running
-        maximum priority. Returns the (n,) row indices written.
+        N agents (sizes given as lists): obs, next_obs: per-agent lists of (n, obs_dim_i); act:
+        per-agent (n, act_dim_i) in [-1, 1]; rew: (n, N); state, next_state: (n, state_dim), or None
+        with state_dim=None; terminated: (n,) bool; psi: per-agent list of dicts of (n, act_dim_i),
+        the policy that acted ("mean", "log_std", "u" for kind gaussian; "mu" for deterministic).
+        One agent (sizes given as ints): obs, next_obs (n, obs_dim); act (n, act_dim); rew (n,);
+        psi one dict of (n, act_dim). One transition may drop the leading n everywhere: obs (obs_dim,),
+        rew a scalar, terminated a bool. Everything is checked before anything is written. New rows
+        get drift 0 and the running maximum priority. Returns the (n,) row indices written.
         """
+        if self.single:
+            obs, act, next_obs, psi = [obs], [act], [next_obs], self._agents("psi", psi)
+            rew = np.reshape(_array("rew", rew), (-1, 1))
         row = _pack(self._field, self.obs_dims, self.act_dims, self.state_dim, self.kind,
                     dict(obs=obs, act=act, rew=rew, next_obs=next_obs, state=state, next_state=next_state,
                          terminated=terminated, psi=psi))
@@ -904,12 +967,15 @@ class ReplayBuffer:
         """After a learner update on the sampled rows idx (B,): set their TD priority from
         td_error (B,) >= 0, the joint |delta|, and their drift against psi_new, the current
         policy's snapshot of them (per-agent dicts of (B, A_i): mean and log_std, or mu).
-        Either may be None. Returns the fresh drift (B,) float32 as cached (for pc and pcper capped at
-        the ladder's top radius, where the window holds every row), or None without psi_new.
+        Either may be None; with one agent (sizes given as ints) psi_new is one dict of (B, A).
+        Returns the fresh drift (B,) float32 as cached (capped at the ladder's top radius, where the
+        window holds every row), or None without psi_new. Only pc and pcper read drift: for the other
+        strategies psi_new is ignored, as are update_radius and refresh_drift, so that one training
+        loop serves every strategy at the cost of the strategy it runs.
         """
         idx = _check_idx(idx, self.size)
         if td_error is not None:
-            td = np.asarray(td_error, np.float64)
+            td = _array("td_error", td_error).astype(np.float64, copy=False)
             if td.shape != idx.shape:
                 raise ValueError(f"td_error must have shape {idx.shape} like idx; got {td.shape}")
             # one pass each way: min is NaN if any entry is, and NaN fails every comparison
@@ -917,9 +983,10 @@ class ReplayBuffer:
                 raise ValueError("td_error must be finite and non-negative (pass |delta|); "
                                  "it contains NaN, inf or a negative value")
         drift = None
-        if psi_new is not None:
+        if psi_new is not None and self.windowed:  # only pc and pcper read drift
             new = {k: np.concatenate(parts, axis=1, dtype=np.float64) for k, parts in
-                   _snapshot("psi_new", psi_new, self.act_dims, len(idx), POLICY_KINDS[self.kind][1], self.kind).items()}
+                   _snapshot("psi_new", self._agents("psi_new", psi_new), self.act_dims, len(idx),
+                             POLICY_KINDS[self.kind][1], self.kind).items()}
             with np.errstate(invalid="ignore", over="ignore"):  # bad input is reported just below
                 drift = self._drift(idx, new).astype(np.float32)
             # NaN or inf anywhere in psi_new makes its rows' drift NaN or inf: one check on (B,), not
@@ -947,6 +1014,15 @@ class ReplayBuffer:
         if new_priority or new_bucket:  # otherwise nothing the sampler reads has changed
             self.index.set(rows, priority if new_priority else self.priority[rows])
         return drift
+
+    def _agents(self, name, psi):
+        """A snapshot argument as the per-agent list the checks read: one agent's dict is wrapped."""
+        if not self.single:
+            return psi
+        if not isinstance(psi, dict):
+            raise ValueError(f"{name} must be a dict of (B, act_dim) arrays with keys {list(POLICY_KINDS[self.kind][1])} "
+                             f"(one agent); got {type(psi).__name__}")
+        return [psi]
 
     def _distinct(self, idx):
         """For rows drawn more than once, keep the last draw: the distinct rows (m,) and where in
@@ -1003,11 +1079,14 @@ class ReplayBuffer:
 
         psi_fn(agent, obs (m, obs_dim)) -> psi dict, called once per agent; or, with joint=True,
         psi_fn(per-agent list of obs) -> per-agent list of psi dicts, called once for all agents
-        (a learner whose actors are stacked makes one pass instead of N).
+        (a learner whose actors are stacked makes one pass instead of N). One agent (sizes given as
+        ints): psi_fn(obs (m, obs_dim)) -> psi dict.
         rows: which rows, now (default: on every refresh_every-th call, the next round-robin chunk of
         refresh_rows * refresh_every rows, or all of them, and with age_refresh the rows whose age
         has passed a power of two since the last such call; nothing on the other calls).
         """
+        if not self.windowed:  # only pc and pcper read the cached drift
+            return
         if rows is None:
             self._refresh_calls += 1
             if not self.size or self._refresh_calls % self.refresh_every:
@@ -1017,10 +1096,10 @@ class ReplayBuffer:
             if not len(rows):
                 return
         rows = _check_idx(rows, self.size)
+        call = _refresh_call(psi_fn, joint, self.single, self.n_agents)
         for start in range(0, len(rows), 65536):  # chunks bound the policy's memory on huge buffers
             chunk = rows[start:start + 65536]
-            obs = [self.record[chunk, sl] for sl in self._agent_slices["obs"]]
-            self.update_drift(chunk, psi_fn(obs) if joint else [psi_fn(i, o) for i, o in enumerate(obs)])
+            self.update_drift(chunk, call([self.record[chunk, sl] for sl in self._agent_slices["obs"]]))
 
     def _round_robin_rows(self, taken=0):
         """The next rows of the sweep: refresh_rows * refresh_every of them less the `taken` rows the
@@ -1051,15 +1130,13 @@ class ReplayBuffer:
     def update_radius(self):
         """One controller step (adapt_radius on median_drift of the cached drift, or the quantile or
         consistency controller), then the clamp safeguard. Returns zeta_t."""
-        if not self.size:
+        if not self.size or not self.windowed:  # only pc and pcper have a radius to move
             return self.zeta
         n = self.size
         # placeholders (new rows' drift 0, never measured) would pull the median towards widening
         median = median_drift(self.drift[:n], self.median_rows, self.rng,
-                              self.measured.flags[:n] if self.windowed and self.measured.unmeasured else None)
+                              self.measured.flags[:n] if self.measured.unmeasured else None)
         self._last["median_drift"] = median
-        if not self.windowed:
-            return self.zeta
         if self.controller == "quantile":  # the lowest rung whose window holds window_frac of the rows
             self.rung = self.index.quantile_rung(self.window_frac, self.size)
         else:  # zeta moves by one factor of kappa: ladder_steps rungs
@@ -1116,14 +1193,17 @@ class ReplayBuffer:
         # what the window saw: how old the batch is, and how stale the drift it was chosen by
         added_at, drift_at = self._stamps.take(idx, axis=0).sum(axis=0) / batch_size
         self._last["sample_age"] = self.n_added - float(added_at)
-        self._last["sample_staleness"] = self.n_updates - float(drift_at)
+        self._last["sample_staleness"] = self.n_updates - float(drift_at) if self.windowed else float("nan")
         agents = lambda name: [rec[:, sl] for sl in self._agent_slices[name]]
         keys = POLICY_KINDS[self.kind][0]
         psi = [{k: rec[:, self._agent_slices[k][i]] for k in keys} for i in range(self.n_agents)]
-        f = self._field
-        return Batch(obs=agents("obs"), act=agents("act"), rew=rec[:, f["rew"]], next_obs=agents("next_obs"),
-                     state=rec[:, f["state"]], next_state=rec[:, f["next_state"]],
-                     terminated=rec[:, f["terminated"].start], psi=psi, idx=idx, weights=weights)
+        f, one = self._field, (lambda x: x[0]) if self.single else (lambda x: x)
+        stateful = self.state_dim is not None
+        return Batch(obs=one(agents("obs")), act=one(agents("act")),
+                     rew=rec[:, f["rew"].start] if self.single else rec[:, f["rew"]], next_obs=one(agents("next_obs")),
+                     state=rec[:, f["state"]] if stateful else None,
+                     next_state=rec[:, f["next_state"]] if stateful else None,
+                     terminated=rec[:, f["terminated"].start], psi=one(psi), idx=idx, weights=weights)
 
     def beta(self):
         """The PER exponent now: beta0 annealed linearly to 1 over beta_steps samples."""
@@ -1159,7 +1239,10 @@ class ReplayBuffer:
         if self.far is not None:
             arrays.update(far=self.far[:n], far_count=self._far_count)
         settings = [p for p in inspect.signature(ReplayBuffer).parameters if p != "seed"]
-        meta = dict(config={k: getattr(self, "index_kind" if k == "index" else k) for k in settings},
+        config = {k: getattr(self, "index_kind" if k == "index" else k) for k in settings}
+        if self.single:  # reloaded in the one-agent form
+            config.update(obs_dims=self.obs_dims[0], act_dims=self.act_dims[0])
+        meta = dict(config=config,
                     scalars={k: getattr(self, k) for k in self._SCALARS},
                     last=self._last, bit_generator=type(self.rng.bit_generator).__name__,
                     rng=self.rng.bit_generator.state)

@@ -1044,3 +1044,103 @@ def test_fresh_drift_beyond_the_top_is_returned_as_cached():
     fresh = buf.update(np.arange(4), psi_new=psi_new)
     assert (fresh == buf.drift[:4]).all() and fresh.max() == buf.ladder.top
     assert not (fresh > buf.zeta_eff).any() and buf.consistent(np.arange(4), psi_new).all()
+
+
+# --- one agent: plain arrays in and out, the same buffer underneath ------------------------------
+
+def one_agent_rows(n, rng):
+    f = lambda *shape: rng.standard_normal((n, *shape)).astype(np.float32)
+    return dict(obs=f(3), act=np.tanh(f(1)), rew=f(), next_obs=f(3), terminated=rng.random(n) < 0.1,
+                psi=dict(mean=f(1), log_std=f(1) * 0.1 - 1, u=f(1)))
+
+
+@pytest.mark.parametrize("strategy", ["uniform", "per", "pcper"])
+def test_one_agent_form_is_the_multi_agent_buffer_without_its_scaffolding(strategy):
+    rng = np.random.default_rng(0)
+    single = ReplayBuffer(3, 1, None, 500, strategy=strategy, seed=1)
+    lists = ReplayBuffer([3], [1], None, 500, strategy=strategy, seed=1)
+    data = one_agent_rows(300, rng)
+    single.add(**data)
+    lists.add(obs=[data["obs"]], act=[data["act"]], rew=data["rew"][:, None], next_obs=[data["next_obs"]],
+              terminated=data["terminated"], psi=[data["psi"]])
+    one = {k: (v[0] if k not in ("rew", "terminated", "psi") else v[0] if k != "psi" else
+               {q: x[0] for q, x in v.items()}) for k, v in data.items()}
+    single.add(obs=one["obs"], act=one["act"], rew=float(one["rew"]), next_obs=one["next_obs"],
+               terminated=bool(one["terminated"]), psi=one["psi"])  # one row: a scalar reward, no n
+    lists.add(obs=[one["obs"]], act=[one["act"]], rew=np.array([[one["rew"]]]), next_obs=[one["next_obs"]],
+              terminated=bool(one["terminated"]), psi=[one["psi"]])
+    for _ in range(5):
+        single.update_radius(), lists.update_radius()
+        a, b = single.sample(64), lists.sample(64)
+        np.testing.assert_array_equal(a.idx, b.idx)
+        assert a.obs.shape == (64, 3) and a.act.shape == (64, 1) and a.rew.shape == (64,) and a.state is None
+        np.testing.assert_array_equal(a.obs, b.obs[0])
+        np.testing.assert_array_equal(a.rew, b.rew[:, 0])
+        np.testing.assert_array_equal(a.psi["mean"], b.psi[0]["mean"])
+        psi_new = dict(mean=a.psi["mean"] + 0.1, log_std=a.psi["log_std"])
+        td = np.abs(a.rew)
+        fa, fb = single.update(a.idx, td_error=td, psi_new=psi_new), lists.update(b.idx, td_error=td, psi_new=[psi_new])
+        assert (fa is None) == (fb is None) and (fa is None or np.array_equal(fa, fb))
+        single.refresh_drift(lambda obs: dict(mean=obs[:, :1], log_std=np.zeros((len(obs), 1))))
+        lists.refresh_drift(lambda agent, obs: dict(mean=obs[:, :1], log_std=np.zeros((len(obs), 1))))
+    np.testing.assert_array_equal(single.drift, lists.drift)
+    np.testing.assert_array_equal(single.priority, lists.priority)
+
+
+def test_one_agent_buffer_saves_and_loads_in_its_form(tmp_path):
+    buf = ReplayBuffer(3, 1, None, 100, seed=0)
+    buf.add(**one_agent_rows(20, np.random.default_rng(0)))
+    buf.save(str(tmp_path / "b.npz"))
+    again = ReplayBuffer.load(str(tmp_path / "b.npz"))
+    assert again.single and again.state_dim is None and again.sample(4).obs.shape == (4, 3)
+
+
+def test_a_buffer_without_state_stores_none():
+    buf = ReplayBuffer([3, 2], [1, 1], None, 50, kind="deterministic", seed=0)
+    buf.add(**{**transitions(10, (3, 2), (1, 1), 2, kind="deterministic"), "state": None, "next_state": None})
+    batch = buf.sample(4)
+    assert batch.state is None and batch.next_state is None
+    with pytest.raises(ValueError, match="state must be None: this buffer was made with state_dim=None"):
+        buf.add(**transitions(1, (3, 2), (1, 1), 2, kind="deterministic"))
+
+
+# --- errors that name what the caller did ------------------------------------------------------
+
+def one_line_error(fn, match):
+    with pytest.raises(ValueError, match=match) as e:
+        fn()
+    assert len(str(e.value).splitlines()) == 1
+
+
+def test_errors_name_the_argument_and_what_it_allows():
+    import types
+    one_line_error(lambda: ReplayBuffer("3", 1, None, 10), r"obs_dims must be an int >= 1 \(one agent\) or a list")
+    one_line_error(lambda: ReplayBuffer([3, 2.5], [1, 1], 2, 10), "obs_dims must be an int >= 1")
+    one_line_error(lambda: ReplayBuffer(3, 1, None, 10, controller="quantle"), r"controller must be one of \['paper'")
+    one_line_error(lambda: ReplayBuffer(3, 1, None, 10, window_frac=2), r"window_frac must be in \(0, 1\]; got 2")
+    buf = ReplayBuffer([3], [1], 2, 50, kind="deterministic", seed=0)
+    buf.add(**transitions(10, (3,), (1,), 2, kind="deterministic"))
+    one_line_error(lambda: buf.refresh_drift(lambda obs: dict(mu=obs[0][:, :1]), rows=np.arange(3), joint=True),
+                   "refresh_drift: psi_fn.obs. with joint=True must return a list of 1 per-agent psi dicts; got dict")
+    one_line_error(lambda: buf.refresh_drift(lambda obs: [dict(mu=obs[0][:, :1])], rows=np.arange(3)),
+                   r"refresh_drift: psi_fn takes 1 argument\(s\); it must be psi_fn\(per-agent list of obs\) with joint=True")
+    fake = types.SimpleNamespace(requires_grad=True)
+    one_line_error(lambda: buf.update(np.arange(2), td_error=fake), "td_error is a tensor that requires grad: pass it .detach")
+    bad = transitions(1, (3,), (1,), 2, kind="deterministic")
+    bad["act"] = [np.array([[1.5]], np.float32)]
+    one_line_error(lambda: buf.add(**bad), r"act must lie in \[-1, 1\], the actor's range")
+    single = ReplayBuffer(3, 1, None, 50, seed=0)
+    single.add(**one_agent_rows(10, np.random.default_rng(0)))
+    one_line_error(lambda: single.update(np.arange(2), psi_new=[dict(mean=np.zeros((2, 1)), log_std=np.zeros((2, 1)))]),
+                   r"psi_new must be a dict of \(B, act_dim\) arrays")
+    one_line_error(lambda: single.refresh_drift(lambda obs: [dict(mean=obs[:, :1])], rows=np.arange(3)),
+                   r"refresh_drift: psi_fn\(obs\) must return a psi dict; got list")
+
+
+def test_a_tensor_that_requires_grad_is_named_by_the_buffer():
+    torch = pytest.importorskip("torch")
+    single = ReplayBuffer(3, 1, None, 50, seed=0)
+    single.add(**one_agent_rows(10, np.random.default_rng(0)))
+    mean = torch.zeros(2, 1, requires_grad=True)
+    one_line_error(lambda: single.update(np.arange(2), psi_new=dict(mean=mean, log_std=torch.zeros(2, 1))),
+                   r"psi_new\[.\]\['mean'\]\[0\] is a tensor that requires grad")
