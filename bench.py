@@ -216,22 +216,28 @@ def one_agent_step_cases(rows, obs_dim=3, act_dim=1):
     return cases
 
 
-def bench_one_agent(rows, iters, rounds):
-    """A training step's buffer calls per case, the cases taking turns `rounds` times, median per
-    call; the ratio to the plain ring buffer measured in the same run."""
+def bench_one_agent(rows, blocks, rounds, block=32):
+    """A training step's buffer calls per case, timed in blocks of `block` steps (a whole refresh
+    period, so that refresh_drift's pass every 32nd call is counted), the cases taking turns
+    `rounds` times after one untimed block each (the first pass measures the rows added at once);
+    the median block per step, and its ratio to the plain ring buffer measured in the same run."""
     cases = one_agent_step_cases(rows)
     times = {name: [] for name in cases}
+    for step in cases.values():
+        for _ in range(block):
+            step()
     for _ in range(rounds):
         for name, step in cases.items():
-            for _ in range(iters):
+            for _ in range(blocks):
                 start = time.perf_counter()
-                step()
-                times[name].append(time.perf_counter() - start)
+                for _ in range(block):
+                    step()
+                times[name].append((time.perf_counter() - start) / block)
     med = {name: float(np.median(t)) for name, t in times.items()}
     base = med["plain NumPy ring"]
     lines = [f"## One agent: a training step's buffer calls, {rows:.0e} rows, batch {BATCH}", "",
-             f"Pendulum-shaped (obs 3, act 1, no state), {rounds} rounds of {iters} steps per case taking turns; "
-             "median per step:", "", "| buffer | per step | x plain |", "|---|---:|---:|"]
+             f"Pendulum-shaped (obs 3, act 1, no state), {rounds} rounds of {blocks} blocks of {block} steps per "
+             "case, the cases taking turns; the median block, per step:", "", "| buffer | per step | x plain |", "|---|---:|---:|"]
     lines += [f"| {name} | {1e6 * t:.0f} µs | {t / base:.2f} |" for name, t in med.items()]
     print("\n" + "\n".join(lines), flush=True)
     return lines
@@ -731,7 +737,7 @@ def main():
             write_section(os.path.join(out, "cost.md"), lines)
             print(f"updated that section of {out}/cost.md")
     if args.only in (None, "one-agent"):
-        bench_one_agent(*((2_000, 20, 2) if args.quick else (100_000, 400, 7)))
+        bench_one_agent(*((2_000, 2, 2) if args.quick else (100_000, 12, 7)))
     if args.only in (None, "threads"):
         bench_threads(*((2_000, 20, 2, 64) if args.quick else (10_000, 300, 7, 256)))
     if args.only in (None, "checkpoint"):
