@@ -697,10 +697,97 @@ def noise_main(argv):
     return a.out
 
 
+# --- a pre-registered test: python run.py report confirm RUNS_DIR --ours NAME --primary NAME ... ----
+
+def welch_power(diff, sd, n_a, n_b, level=LEVEL):
+    """The power of a two-sided Welch test at 1 - level to detect a true difference `diff` when both
+    groups have standard deviation sd: the noncentral t with Welch-Satterthwaite's degrees of freedom."""
+    se = sd * np.sqrt(1 / n_a + 1 / n_b)
+    dof = (1 / n_a + 1 / n_b) ** 2 / (1 / (n_a ** 2 * (n_a - 1)) + 1 / (n_b ** 2 * (n_b - 1)))
+    t = stats.t.ppf(1 - (1 - level) / 2, dof)
+    delta = abs(diff) / se
+    return float(stats.nct.sf(t, dof, delta) + stats.nct.cdf(-t, dof, delta))
+
+
+def confirm_markdown(runs, ours, primary, secondary, level=LEVEL):
+    """The confirmatory test: ours against primary on the final return, Welch alone (H1); then
+    ours against each of secondary on the final return and ours against primary on the curve
+    mean, Holm's step-down correction among those. runs: load_runs' runs of one task and budget."""
+    table, unfinished, _ = cells(runs)
+    if len(table) != 1:
+        raise SystemExit(f"report confirm: expected the runs of one task and budget; got {sorted(table)}")
+    (env, budget), by_replay = next(iter(table.items()))
+    missing = [n for n in (ours, primary, *secondary) if n not in by_replay]
+    if missing:
+        raise SystemExit(f"report confirm: no finished runs of {missing} (present: {sorted(by_replay)})")
+    value = lambda name, key: np.array([s[key] for _, s in sorted(by_replay[name].items())])
+    a, b = value(ours, "final"), value(primary, "final")
+    p, (low, high) = welch(a, b, level)
+    diff = float(a.mean() - b.mean())
+    sd = float(np.sqrt(((len(a) - 1) * a.var(ddof=1) + (len(b) - 1) * b.var(ddof=1)) / (len(a) + len(b) - 2)))
+    words = verdict(diff, p, level)
+    lines = [f"Confirmatory test, {env}, {budget} steps ({AGGREGATION[env]} over agents; final return = the mean of "
+             f"the evaluations in the last {100 * FINAL_FRACTION:g} % of the steps).", "",
+             "| configuration | seeds | final return, mean ± std | curve mean, mean ± std |", "|---|---:|---:|---:|"]
+    for name in (ours, primary, *secondary):
+        f, c = value(name, "final"), value(name, "curve")
+        lines.append(f"| {name} | {len(f)} | {f.mean():.2f} ± {f.std(ddof=1):.2f} | {c.mean():.2f} ± {c.std(ddof=1):.2f} |")
+    lines += ["", f"**H1**, {ours} against {primary}, final return: {diff:+.2f}, Welch 95 % interval "
+              f"[{low:+.2f}, {high:+.2f}], p = {p:.4f} (two-sided, alone): {words} (n = {len(a)} vs {len(b)}).",
+              f"Power of this design for the difference found ({diff:+.2f}) at the pooled seed SD {sd:.2f}: "
+              f"{welch_power(diff, sd, len(a), len(b), level):.2f}; the difference it detects with 80 % power: "
+              f"{detectable(sd, len(a), len(b), level):.2f}.", ""]
+    tests = [(f"{ours} against {s}, final return", value(ours, "final"), value(s, "final")) for s in secondary]
+    tests.append((f"{ours} against {primary}, curve mean", value(ours, "curve"), value(primary, "curve")))
+    pvalues = np.array([welch(x, y, level)[0] for _, x, y in tests])
+    adjusted, levels = holm_levels(pvalues, level)
+    lines.append("Secondary comparisons, Welch's test with Holm's step-down correction among them:")
+    for (what, x, y), p_raw, p_holm, lvl in zip(tests, pvalues, adjusted, levels):
+        lo, hi = welch(x, y, lvl)[1]
+        d = float(x.mean() - y.mean())
+        lines.append(f"- {what}: {d:+.2f}, {100 * lvl:.1f} % Welch interval [{lo:+.2f}, {hi:+.2f}], p = {p_raw:.4f} "
+                     f"(Holm {p_holm:.4f}): {verdict(d, p_holm, level)} (n = {len(x)} vs {len(y)})")
+    if unfinished:
+        lines += ["", "Not counted (unfinished or damaged): " + ", ".join(os.path.basename(r["dir"]) for r in unfinished)]
+    return "\n".join(lines) + "\n"
+
+
+def detectable(sd, n_a, n_b, level=LEVEL, power=0.8):
+    """The smallest true difference a two-sided Welch test detects with the given power."""
+    from scipy import optimize
+    se = sd * np.sqrt(1 / n_a + 1 / n_b)  # power is about 1 by 8 standard errors
+    return float(optimize.brentq(lambda d: welch_power(d, sd, n_a, n_b, level) - power, 1e-9 * se, 8 * se))
+
+
+def confirm_main(argv):
+    p = argparse.ArgumentParser(prog="run.py report confirm",
+                                description="A pre-registered comparison: one primary test, alone, then secondary "
+                                            "ones under Holm's correction.")
+    p.error = lambda message: p.exit(2, f"{p.prog}: error: {message}\n")
+    p.add_argument("runs_dir", metavar="RUNS_DIR", help="the study's run folders")
+    p.add_argument("--ours", required=True, help="the configuration tested, as the table names it")
+    p.add_argument("--primary", required=True, help="the configuration of the primary hypothesis")
+    p.add_argument("--secondary", action="append", default=[], help="a configuration for a secondary comparison")
+    p.add_argument("--out", required=True, metavar="FILE.md", help="where to write the result")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    a = p.parse_args(argv)
+    if not os.path.isdir(a.runs_dir):
+        p.error(f"{a.runs_dir}: not a folder")
+    if os.path.exists(a.out) and not a.overwrite:
+        p.error(f"--out {a.out} exists already: give another, or --overwrite")
+    text = confirm_markdown(load_runs(a.runs_dir), a.ours, a.primary, a.secondary)
+    with open(a.out, "w") as f:
+        f.write(text)
+    print(text, end="")
+    return a.out
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["noise"]:
         return noise_main(argv[1:])
+    if argv[:1] == ["confirm"]:
+        return confirm_main(argv[1:])
     p = argparse.ArgumentParser(prog="run.py report", description=" ".join(__doc__.split("\n\n")[0].split()) +
                                 " An --out folder that holds a report already is kept unless --overwrite.")
     p.error = lambda message: p.exit(2, f"{p.prog}: error: {message}\n")  # one line, no usage dump

@@ -367,3 +367,25 @@ def test_welch_by_hand_with_unequal_sizes_and_variances():
     assert p == pytest.approx(2 * stats.t.sf(abs(t), dof))
     half = stats.t.ppf(0.95, dof) * np.sqrt(va + vb)
     assert (low, high) == pytest.approx((a.mean() - b.mean() - half, a.mean() - b.mean() + half))
+
+
+def test_welch_power_matches_simulated_rejections():
+    from scipy import stats
+    rng = np.random.default_rng(5)
+    for diff in (0.0, 1.0, 1.6):
+        a = rng.normal(diff, 1.2, (4000, 10))
+        b = rng.normal(0.0, 1.2, (4000, 10))
+        rejected = (stats.ttest_ind(a, b, axis=1, equal_var=False).pvalue < 0.05).mean()
+        assert report.welch_power(diff, 1.2, 10, 10) == pytest.approx(rejected, abs=0.03)
+    assert report.detectable(1.2, 10, 10) == pytest.approx(1.59, abs=0.01)
+
+
+def test_confirm_tests_the_primary_alone_and_holm_among_the_secondary(tmp_path):
+    for seed in range(6):
+        fake_run(tmp_path, "spread", "pcper", seed, [-30, -15 - 0.5 * seed])
+        fake_run(tmp_path, "spread", "per", seed, [-30, -18 - 0.5 * seed])
+        fake_run(tmp_path, "spread", "uniform", seed, [-30, -15.5 - 0.5 * seed])
+    text = report.confirm_markdown(report.load_runs(tmp_path), "pcper", "per", ["uniform"])
+    assert "**H1**, pcper against per, final return: +3.00" in text and "(two-sided, alone): better (n = 6 vs 6)" in text
+    assert "- pcper against uniform, final return: +0.50" in text and "- pcper against per, curve mean: +1.50" in text
+    assert text.count("Holm") >= 3
