@@ -662,6 +662,32 @@ def bench_fidelity(runs_dir=FIDELITY_RUNS):
     return lines
 
 
+def bench_eval_share(runs_dir, without_dir, warmup_rows=4):
+    """The evaluation's share of a run's wall time, read from timing.csv (nothing timed here): the
+    warm-up rows (no updates) of finished runs in runs_dir, each holding one evaluation, against the
+    warm-up rows of runs in without_dir that evaluated at none of them, both made two at a time; a
+    run of runs_dir has a row per evaluation (Spread's defaults)."""
+    def rows(d):
+        with open(os.path.join(d, "timing.csv")) as f:
+            return [(int(step), float(seconds)) for step, seconds, _ in (line.split(",") for line in f.readlines()[1:])]
+    def finished(d):
+        config = run.read_config(os.path.join(d, "config.json"))
+        return rows(d) and rows(d)[-1][0] == config["steps"]
+    runs = [os.path.join(runs_dir, d) for d in sorted(os.listdir(runs_dir)) if "__" in d]
+    runs = [d for d in runs if os.path.isfile(os.path.join(d, "timing.csv")) and finished(d)]
+    base = [os.path.join(without_dir, d) for d in sorted(os.listdir(without_dir)) if "__" in d]
+    with_eval = [t for d in runs for _, t in rows(d)[:warmup_rows]]
+    without = [t for d in base for _, t in rows(d)[:warmup_rows]]
+    one = float(np.median(with_eval) - np.median(without))
+    run_s = float(np.median([sum(t for _, t in rows(d)) for d in runs]))
+    evals = len(rows(runs[0]))
+    line = (f"{len(runs)} finished runs in {runs_dir}: a warm-up row takes {np.median(with_eval):.2f} s with an "
+            f"evaluation and {np.median(without):.2f} s without ({without_dir}), so one evaluation {one:.2f} s; a run "
+            f"{run_s:.0f} s, its {evals} evaluations {evals * one:.0f} s = {100 * evals * one / run_s:.1f} % of it")
+    print(line)
+    return line
+
+
 def write_section(path, lines):
     """Replace the section of the markdown file at path that starts with lines[0] (up to the next
     '## ' heading) by lines, or append it."""
@@ -714,7 +740,7 @@ def main():
     parser.add_argument("--out", default=None, help="where cost.md and cost.png go (default: results; "
                         "none with --quick)")
     parser.add_argument("--only", choices=["replay", "masac", "cost", "share", "flat", "fidelity", "checkpoint",
-                                           "threads", "one-agent"],
+                                           "threads", "one-agent", "eval-share"],
                         default=None,
                         help="run one section")
     args = parser.parse_args()
@@ -736,6 +762,8 @@ def main():
         if out:
             write_section(os.path.join(out, "cost.md"), lines)
             print(f"updated that section of {out}/cost.md")
+    if args.only == "eval-share":  # read from runs, nothing timed
+        bench_eval_share("results/spread_confirm/runs", "results/eval_noise/runs")
     if args.only in (None, "one-agent"):
         bench_one_agent(*((2_000, 2, 2) if args.quick else (100_000, 12, 7)))
     if args.only in (None, "threads"):
