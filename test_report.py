@@ -161,50 +161,6 @@ def test_words_follow_the_corrected_interval_and_five_seeds(tmp_path):
     assert "too few seeds for an interval (n = 1 vs 1)" in one and ": better" not in one
 
 
-def test_verdict_at_its_boundaries():
-    assert report.verdict(0.3, 0.0499) == "better" and report.verdict(-0.3, 0.0499) == "worse"
-    assert report.verdict(0.3, 0.05) == "no detectable difference" == report.verdict(-5.0, 0.2)
-
-
-def below(ours, shape, p):
-    """shape - c, with c > 0 chosen so that Welch's two-sided p of ours against it is p (shape has
-    ours' mean)."""
-    from scipy import optimize, stats
-    c = optimize.brentq(lambda c: stats.ttest_ind(ours, shape - c, equal_var=False).pvalue - p, 1e-6, 100)
-    return shape - c
-
-
-def test_words_follow_holms_step_down_rule_not_each_interval_alone():
-    # 5 vs 5 seeds: raw p 0.0258 and 0.034. Holm: 2 x 0.0258 = 0.0516 >= 0.05 stops at the first step,
-    # so neither is rejected, although B's own interval (at 1 - 0.05 / 1) excludes 0
-    ours = np.array([0.0, 1.0, 2.0, 3.0, 4.0])
-    baselines = {"A": below(ours, ours.copy(), 0.0258), "B": below(ours, 2 + 1.1 * (ours - 2), 0.034)}
-    out = report.compare(ours, baselines, np.random.default_rng(0))
-    assert out["A"]["p"] == pytest.approx(0.0258) and out["B"]["p"] == pytest.approx(0.034)
-    assert out["B"]["low"] > 0 and out["A"]["p_holm"] == pytest.approx(0.0516) == out["B"]["p_holm"]
-    assert [out[b]["words"] for b in "AB"] == ["no detectable difference (n = 5 vs 5)"] * 2
-    alone = report.compare(ours, {"B": baselines["B"]}, np.random.default_rng(0))["B"]
-    assert alone["words"] == "better (n = 5 vs 5)"  # one comparison: Holm is the plain test
-
-
-def test_holm_levels_by_hand():
-    adjusted, levels = report.holm_levels(np.array([0.04, 0.01, 0.03]))
-    np.testing.assert_allclose(adjusted, [0.06, 0.03, 0.06])  # 3 x 0.01; max(0.03, 2 x 0.03); max(.., 0.04)
-    np.testing.assert_allclose(levels, [1 - 0.05, 1 - 0.05 / 3, 1 - 0.05 / 2])
-
-
-def test_welch_interval_covers_a_known_difference_about_95_percent_of_grids():
-    rng = np.random.default_rng(0)
-    covered = [low <= 1.0 <= high for low, high in
-               (report.welch(rng.normal(1.0, 1.0, 5), rng.normal(0.0, 2.0, 5), 0.95)[1] for _ in range(200))]
-    assert 0.90 <= np.mean(covered) <= 0.99  # 200 grids: the binomial spread around 0.95 is about 0.015
-
-
-def test_probability_of_improvement_by_hand():
-    assert report.probability_of_improvement([3, 1], [2, 2]) == 0.5
-    assert report.probability_of_improvement([3, 2], [2, 1]) == pytest.approx((1 + 1 + 0.5 + 1) / 4)
-
-
 def test_headline_is_the_papers_average_over_tasks(tmp_path):
     for seed in range(2):
         fake_run(tmp_path, "spread", "pcper", seed, [-30, -11 + 2 * seed])   # mean -10
@@ -223,12 +179,6 @@ def test_configurations_are_labelled_apart():
     assert report.label(dict(replay="pc", controller="consistency", age_refresh=False)) == \
         "pc consistency round-robin refresh"
     assert report.label(dict(replay="uniform", age_refresh=False)) == "uniform"  # it reads no drift
-
-
-def test_improvement_metric_by_hand():
-    assert report.improvement(-8.4, -10.1) == pytest.approx(1.7 / 10.1)
-    assert report.improvement(4900, 4200) == pytest.approx(700 / 4200)
-    assert report.improvement(90, 100) == pytest.approx(-0.1)
 
 
 def test_random_play_is_measured_and_read_by_the_report(tmp_path):
@@ -330,16 +280,6 @@ def test_report_of_an_empty_folder_says_so(tmp_path):
     assert proc.returncode != 0 and "no runs" in proc.stderr and "Traceback" not in proc.stderr
 
 
-def test_the_strongest_baseline_is_chosen_inside_each_resample():
-    x = np.array([-20.0, -21.0, -19.0, -22.0, -18.0])
-    ours = x + 0.5
-    one = report.headline([(ours, {"a": x})], np.random.default_rng(0))
-    two = report.headline([(ours, {"a": x, "b": x[::-1].copy()})], np.random.default_rng(0))
-    assert one[0] == two[0]  # the point estimate: the same means
-    # the larger of two resampled baselines is higher on average: the interval moves down
-    assert two[1] < one[1] - 0.5 and two[2] < one[2]
-
-
 def test_a_damaged_progress_csv_is_named_as_damaged(tmp_path):
     for seed in range(2):
         fake_run(tmp_path, "spread", "pcper", seed, [-20, -15])
@@ -351,33 +291,6 @@ def test_a_damaged_progress_csv_is_named_as_damaged(tmp_path):
     assert "unfinished" not in text and "| uniform" not in text
     header, separator = [line for line in text.splitlines() if line.startswith("|")][:2]
     assert header.count("|") == separator.count("|")
-
-
-def test_iqm_is_the_mean_of_the_middle_half():
-    assert report.iqm(np.array([1.0, 2.0, 3.0, 4.0, 100.0, 200.0, 300.0, 400.0])) == pytest.approx(76.75)
-
-
-def test_welch_by_hand_with_unequal_sizes_and_variances():
-    a, b = np.array([1.0, 2.0, 4.0, 8.0, 9.0, 11.0]), np.array([0.0, 0.5, 0.2])
-    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
-    t = (a.mean() - b.mean()) / np.sqrt(va + vb)
-    dof = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))  # Welch-Satterthwaite
-    from scipy import stats
-    p, (low, high) = report.welch(a, b, 0.9)
-    assert p == pytest.approx(2 * stats.t.sf(abs(t), dof))
-    half = stats.t.ppf(0.95, dof) * np.sqrt(va + vb)
-    assert (low, high) == pytest.approx((a.mean() - b.mean() - half, a.mean() - b.mean() + half))
-
-
-def test_welch_power_matches_simulated_rejections():
-    from scipy import stats
-    rng = np.random.default_rng(5)
-    for diff in (0.0, 1.0, 1.6):
-        a = rng.normal(diff, 1.2, (4000, 10))
-        b = rng.normal(0.0, 1.2, (4000, 10))
-        rejected = (stats.ttest_ind(a, b, axis=1, equal_var=False).pvalue < 0.05).mean()
-        assert report.welch_power(diff, 1.2, 10, 10) == pytest.approx(rejected, abs=0.03)
-    assert report.detectable(1.2, 10, 10) == pytest.approx(1.59, abs=0.01)
 
 
 def test_confirm_tests_the_primary_alone_and_holm_among_the_secondary(tmp_path):

@@ -1,0 +1,150 @@
+"""The report's statistics as pure functions: the seed is the unit, and a handful of seeds a side.
+
+    iqm, iqm_interval                 the interquartile mean and its bootstrap interval (Agarwal et al. 2021)
+    welch, holm_levels, verdict       Welch's test, Holm's step-down correction, the only words used
+    compare                           one configuration against several, Holm-corrected across them
+    probability_of_improvement        P(a random seed of A beats one of B), and its bootstrap interval
+    headline                          the paper's average improvement over the strongest baseline
+    welch_power, detectable           what a design can see
+    block_means                       disjoint block means, for an evaluation's own noise
+"""
+
+import numpy as np
+from scipy import stats
+
+LEVEL = 0.95
+RESAMPLES = 4000
+MIN_SEEDS = 5  # fewer seeds a side: means only, no interval or test
+MIN_IQM_SEEDS = 4  # trim_mean(x, 0.25) trims nothing below 4 seeds: the "IQM" would be the mean
+
+
+def iqm(x, axis=-1):
+    """The interquartile mean: the mean of the middle half (Agarwal et al. 2021)."""
+    return stats.trim_mean(x, 0.25, axis=axis)
+
+
+def iqm_interval(x, rng, level=LEVEL):
+    """A percentile bootstrap interval of the IQM, resampling seeds (one stratum: one task)."""
+    x = np.asarray(x, float)
+    if len(x) < 2:
+        return float("nan"), float("nan")
+    resampled = iqm(x[rng.integers(0, len(x), (RESAMPLES, len(x)))])
+    return tuple(np.quantile(resampled, [(1 - level) / 2, (1 + level) / 2]))
+
+
+def welch(a, b, level):
+    """Welch's t-test of mean(a) = mean(b): the two-sided p-value and the confidence interval of
+    mean(a) - mean(b) at `level`. With no spread in either group: p 0 or 1, the interval a point."""
+    if np.ptp(a) == 0 and np.ptp(b) == 0:
+        d = float(np.mean(a) - np.mean(b))
+        return (0.0 if d else 1.0), (d, d)
+    test = stats.ttest_ind(a, b, equal_var=False)
+    ci = test.confidence_interval(confidence_level=level)
+    return float(test.pvalue), (float(ci.low), float(ci.high))
+
+
+def probability_of_improvement(a, b):
+    """P(A > B) + P(A = B) / 2 for a random seed of each (the Mann-Whitney U over n_a n_b)."""
+    a, b = np.asarray(a, float)[:, None], np.asarray(b, float)[None, :]
+    return float(((a > b) + 0.5 * (a == b)).mean())
+
+
+def improvement_interval(a, b, level, rng):
+    """A percentile bootstrap interval of P(A > B), each group resampled apart."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    ra, rb = a[rng.integers(0, len(a), (RESAMPLES, len(a)))], b[rng.integers(0, len(b), (RESAMPLES, len(b)))]
+    p = ((ra[:, :, None] > rb[:, None, :]) + 0.5 * (ra[:, :, None] == rb[:, None, :])).mean(axis=(1, 2))
+    return tuple(np.quantile(p, [(1 - level) / 2, (1 + level) / 2]))
+
+
+def holm_levels(pvalues, level=LEVEL):
+    """Holm's step-down correction for m comparisons: each one's adjusted p-value and the confidence
+    level of its corrected interval (1 - alpha / (m - rank), rank 0 for the smallest p)."""
+    m, alpha = len(pvalues), 1 - level
+    order = np.argsort(pvalues, kind="stable")
+    adjusted, levels, running = np.empty(m), np.empty(m), 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (m - rank) * pvalues[i]))
+        adjusted[i], levels[i] = running, 1 - alpha / (m - rank)
+    return adjusted, levels
+
+
+def verdict(diff, p_holm, level=LEVEL):
+    """The only words the report uses for a difference: better or worse where Holm's step-down rule
+    rejects equality (the Holm-adjusted p-value below 1 - level), else no detectable difference."""
+    if p_holm < round(1 - level, 12):  # 1 - 0.95 is 0.05 plus rounding
+        return "better" if diff > 0 else "worse"
+    return "no detectable difference"
+
+
+def compare(ours, baselines, rng, level=LEVEL):
+    """Final returns of ours against each baseline's: {name: dict(diff, words, and with MIN_SEEDS or
+    more a side: low, high (Welch's interval at the Holm level), level, p, p_holm, poi, poi_low,
+    poi_high)}, Holm-corrected across the baselines that are tested. Below MIN_SEEDS a side no
+    interval or test is made: a bootstrap of so few seeds covers less often than its level says."""
+    out = {b: dict(diff=float(np.mean(ours) - np.mean(theirs)),
+                   words=f"too few seeds for an interval (n = {len(ours)} vs {len(theirs)})")
+           for b, theirs in baselines.items()}
+    tested = [b for b, theirs in baselines.items() if min(len(ours), len(theirs)) >= MIN_SEEDS]
+    if not tested:
+        return out
+    pvalues = np.array([welch(ours, baselines[b], level)[0] for b in tested])
+    adjusted, levels = holm_levels(pvalues, level)
+    for b, p, p_holm, lvl in zip(tested, pvalues, adjusted, levels):
+        theirs = baselines[b]
+        low, high = welch(ours, theirs, lvl)[1]
+        poi_low, poi_high = improvement_interval(ours, theirs, level, rng)
+        words = verdict(out[b]["diff"], p_holm, level) + f" (n = {len(ours)} vs {len(theirs)})"
+        out[b].update(low=low, high=high, level=lvl, p=p, p_holm=p_holm, poi=probability_of_improvement(ours, theirs),
+                      poi_low=poi_low, poi_high=poi_high, words=words)
+    return out
+
+
+def improvement(ours, best):
+    """Relative improvement of ours over best, as a fraction of |best| (positive: ours is higher)."""
+    return (ours - best) / abs(best)
+
+
+def resampled_means(x, rng):
+    """RESAMPLES bootstrap means of x (n,): (RESAMPLES,)."""
+    x = np.asarray(x, float)
+    return x[rng.integers(0, len(x), (RESAMPLES, len(x)))].mean(1)
+
+
+def headline(groups, rng, level=LEVEL):
+    """The paper's average: the mean over tasks of pcper's % improvement over each task's strongest
+    baseline, with a percentile bootstrap interval resampling the seeds of every group; the strongest
+    baseline is chosen again inside each resample. groups: [(pcper finals, {baseline: finals})].
+    Returns (gain, low, high) in %; no interval below MIN_SEEDS seeds in any group."""
+    gain = 100 * np.mean([improvement(np.mean(a), max(np.mean(b) for b in bs.values())) for a, bs in groups])
+    if min(min(len(a), *(len(b) for b in bs.values())) for a, bs in groups) < MIN_SEEDS:
+        return gain, float("nan"), float("nan")
+    draws = []
+    for a, bs in groups:
+        best = np.max([resampled_means(b, rng) for b in bs.values()], axis=0)
+        draws.append((resampled_means(a, rng) - best) / np.abs(best))
+    low, high = np.quantile(100 * np.mean(draws, axis=0), [(1 - level) / 2, (1 + level) / 2])
+    return gain, float(low), float(high)
+
+
+def welch_power(diff, sd, n_a, n_b, level=LEVEL):
+    """The power of a two-sided Welch test at 1 - level to detect a true difference `diff` when both
+    groups have standard deviation sd: the noncentral t with Welch-Satterthwaite's degrees of freedom."""
+    se = sd * np.sqrt(1 / n_a + 1 / n_b)
+    dof = (1 / n_a + 1 / n_b) ** 2 / (1 / (n_a ** 2 * (n_a - 1)) + 1 / (n_b ** 2 * (n_b - 1)))
+    t = stats.t.ppf(1 - (1 - level) / 2, dof)
+    delta = abs(diff) / se
+    return float(stats.nct.sf(t, dof, delta) + stats.nct.cdf(-t, dof, delta))
+
+
+def detectable(sd, n_a, n_b, level=LEVEL, power=0.8):
+    """The smallest true difference a two-sided Welch test detects with the given power."""
+    from scipy import optimize
+    se = sd * np.sqrt(1 / n_a + 1 / n_b)  # power is about 1 by 8 standard errors
+    return float(optimize.brentq(lambda d: welch_power(d, sd, n_a, n_b, level) - power, 1e-9 * se, 8 * se))
+
+
+def block_means(returns, block):
+    """returns: (n,) episode returns -> (n // block,) means of disjoint consecutive blocks."""
+    k = len(returns) // block
+    return np.asarray(returns[:k * block]).reshape(k, block).mean(axis=1)
