@@ -833,7 +833,7 @@ class ReplayBuffer:
     written, O(|B|) per sample); both sample from the same distribution. controller: "paper"
     (adapt_radius), "quantile" (quantile_radius with window_frac) or "consistency"
     (consistency_radius). age_refresh: the pass re-measures each row at ages 1, 2, 4, ... first
-    (see _aged_rows), the sweep fills the rest. ladder_steps: rungs per factor kappa (see Ladder). seed: int, None or
+    (see _aged_rows), the sweep fills the rest. ladder_steps: rungs per factor kappa (see Ladder; None: 4 for the quantile controller, else 1). seed: int, None or
     np.random.Generator.
 
     Per learner update: update_radius; sample; update (the batch's TD error and fresh snapshot);
@@ -848,7 +848,7 @@ class ReplayBuffer:
     def __init__(self, obs_dims, act_dims, state_dim, capacity, kind="gaussian", strategy="pcper",
                  zeta_target=0.04, kappa=3.0, alpha=0.6, eps=1e-6, beta0=None, beta_steps=1_000_000,
                  min_window=None, clamp_zeta=True, refresh_rows=32, refresh_every=32, median_rows=4096,
-                 index="ladder", controller="paper", window_frac=0.25, age_refresh=True, ladder_steps=1,
+                 index="ladder", controller="paper", window_frac=0.25, age_refresh=True, ladder_steps=None,
                  seed=None):
         # one agent given as ints: plain arrays in and out, no per-agent lists (see _one_agent)
         self.single = isinstance(obs_dims, (int, np.integer)) and isinstance(act_dims, (int, np.integer))
@@ -856,6 +856,8 @@ class ReplayBuffer:
         _check_settings(strategy, kind, obs_dims, act_dims, zeta_target, kappa, alpha, eps, beta0, refresh_rows, index,
                         controller, window_frac)
         self.controller, self.window_frac, self.age_refresh = controller, float(window_frac), bool(age_refresh)
+        # the quantile controller's window comes within about a tenth of window_frac on 4 rungs per factor
+        ladder_steps = (4 if controller == "quantile" else 1) if ladder_steps is None else ladder_steps
         self.ladder_steps = _check_int("ladder_steps", ladder_steps, 1)
         self.obs_dims, self.act_dims = obs_dims, act_dims
         self.state_dim = None if state_dim is None else _check_int("state_dim (or None: no state)", state_dim, 1)
