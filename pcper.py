@@ -807,6 +807,49 @@ def _refresh_call(psi_fn, joint, single, n_agents):
     return lambda obs: [returned(psi_fn(i, o), "(agent, obs)") for i, o in enumerate(obs)]
 
 
+def _one_row_pieces(field, kind, t):
+    """The pieces of one transition t in the record's field order (per-agent fields agent by agent)."""
+    per_agent = {"obs": t["obs"], "next_obs": t["next_obs"], "act": t["act"]}
+    pieces = []
+    for name in field:
+        if name in per_agent:
+            pieces += per_agent[name]
+        elif name in POLICY_KINDS[kind][0]:
+            pieces += [p[name] for p in t["psi"]]
+        elif t[name] is not None:
+            pieces.append(t[name])
+    return pieces
+
+
+def _one_row_sizes(field, obs_dims, act_dims, n_agents):
+    """The size of each piece _one_row_pieces gives, for the record's layout."""
+    sizes = {"obs": obs_dims, "next_obs": obs_dims, "act": act_dims}
+    out = []
+    for name, cols in field.items():
+        out += sizes.get(name, act_dims if name not in ("rew", "state", "next_state", "terminated") else
+                         [cols.stop - cols.start] if cols.stop > cols.start else [])
+    return out
+
+
+def _pack_one(field, sizes, kind, t):
+    """One transition packed into a (1, record width) float32 record, or None when it is not plainly
+    one well-formed row (then _pack checks it and names the problem)."""
+    term = t["terminated"]
+    if not isinstance(term, (bool, np.bool_)) and not (isinstance(term, (int, np.integer)) and term in (0, 1)):
+        return None
+    try:
+        pieces = [np.ravel(np.asarray(x, np.float32)) for x in _one_row_pieces(field, kind, t)]
+    except Exception:  # ragged lists, strings, tensors with a graph, missing keys: _pack says which
+        return None
+    if len(pieces) != len(sizes) or any(len(p) != s for p, s in zip(pieces, sizes)):
+        return None
+    row = np.concatenate(pieces)[None, :]
+    act = row[:, field["act"]]
+    if not np.isfinite(row).all() or act.min() < -1 or act.max() > 1:
+        return None
+    return row
+
+
 def _check_idx(idx, size):
     idx = np.asarray(idx)
     if idx.ndim != 1 or not (idx.dtype.kind in "iu" or idx.size == 0):
@@ -883,6 +926,7 @@ class ReplayBuffer:
         self._psi_in_columns = {k: slice(self._field[k].start - self._psi_columns.start,
                                          self._field[k].stop - self._psi_columns.start) for k in keys}
         self._act_starts = np.cumsum([0] + self.act_dims[:-1])
+        self._one_row_sizes = _one_row_sizes(self._field, self.obs_dims, self.act_dims, self.n_agents)
         self.drift = np.zeros(self.capacity, np.float32)  # the cached C(tau) per row
         # per row: insertion count (for replay age) and update count when its drift was computed
         # (staleness), side by side so a batch's logging figures cost one gather
@@ -943,9 +987,13 @@ class ReplayBuffer:
         if self.single:
             obs, act, next_obs, psi = [obs], [act], [next_obs], self._agents("psi", psi)
             rew = np.reshape(_array("rew", rew), (-1, 1))
-        row = _pack(self._field, self.obs_dims, self.act_dims, self.state_dim, self.kind,
-                    dict(obs=obs, act=act, rew=rew, next_obs=next_obs, state=state, next_state=next_state,
-                         terminated=terminated, psi=psi))
+        t = dict(obs=obs, act=act, rew=rew, next_obs=next_obs, state=state, next_state=next_state,
+                 terminated=terminated, psi=psi)
+        # one transition (every environment step's add): a quick pack; anything it cannot vouch
+        # for goes through _pack, which names what is wrong
+        row = _pack_one(self._field, self._one_row_sizes, self.kind, t)
+        if row is None:
+            row = _pack(self._field, self.obs_dims, self.act_dims, self.state_dim, self.kind, t)
         n = len(row)
         if n > self.capacity:
             raise ValueError(f"cannot add {n} rows to a buffer of capacity {self.capacity}")

@@ -1144,3 +1144,22 @@ def test_a_tensor_that_requires_grad_is_named_by_the_buffer():
     mean = torch.zeros(2, 1, requires_grad=True)
     one_line_error(lambda: single.update(np.arange(2), psi_new=dict(mean=mean, log_std=torch.zeros(2, 1))),
                    r"psi_new\[.\]\['mean'\]\[0\] is a tensor that requires grad")
+
+
+@pytest.mark.parametrize("kind, obs_dims, act_dims, state_dim", [("gaussian", (4, 2), (2, 1), 5),
+                                                                ("deterministic", (3,), (1,), None),
+                                                                ("gaussian", (3, 3, 3), (3, 1, 3), 7)])
+def test_one_transition_packs_as_the_general_path_does(kind, obs_dims, act_dims, state_dim):
+    rng = np.random.default_rng(4)
+    buf = ReplayBuffer(list(obs_dims), list(act_dims), state_dim, 10, kind=kind, seed=0)
+    for k in range(20):
+        t = transitions(1, obs_dims, act_dims, state_dim or 1, rng=rng, kind=kind)
+        t = {key: ([x[0] for x in v] if key in ("obs", "next_obs", "act") else
+                   [{q: x[0].astype(np.float64) for q, x in p.items()} for p in v] if key == "psi" else
+                   None if key in ("state", "next_state") and state_dim is None else
+                   bool(v[0]) if key == "terminated" else v[0]) for key, v in t.items()}
+        quick = pcper._pack_one(buf._field, buf._one_row_sizes, kind, t)
+        assert quick is not None and quick.dtype == np.float32
+        np.testing.assert_array_equal(quick, pcper._pack(buf._field, buf.obs_dims, buf.act_dims, state_dim, kind, t))
+    t["act"] = [np.full(d, 2.0) for d in act_dims]  # out of range: left to _pack, which names it
+    assert pcper._pack_one(buf._field, buf._one_row_sizes, kind, t) is None
