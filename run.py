@@ -168,6 +168,22 @@ def build_parser():
     a("--checkpoint-every", type=positive(int), default=50_000, help="steps between checkpoints")
     a("--checkpoint-minutes", type=positive(float), default=10.0,
       help="also checkpoint after this many minutes of wall time since the last checkpoint")
+    learner_arguments(a)
+    replay_arguments(a)
+    a("--device", default="cpu", help="torch device: cpu, or cuda (cuda:N) when present")
+    a("--threads", type=positive(int), default=None,
+      help=f"torch CPU threads (default: a single run every core it may use, at most {THREAD_CAP}; a grid 1 per worker)")
+    a("--runs-dir", default="runs", help="where run folders go")
+    a("--resume", metavar="RUN_DIR", default=None,
+      help="continue the run in RUN_DIR from its checkpoint (or start it over there if it has none); "
+           f"only {', '.join(RESUME_FLAGS)} may be given with it")
+    a("--stop-at", type=positive(int), default=None, help="stop cleanly after this step, as Ctrl-C would; resumable")
+    a("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    return p
+
+
+def learner_arguments(a):
+    """The learner's flags (MASAC's and MATD3's), the paper's settings by default."""
     a("--batch-size", type=positive(int), default=128, help="minibatch size")
     a("--buffer-size", type=positive(int), default=5_000_000, help="replay capacity")
     a("--learning-starts", type=non_negative_int, default=5000,
@@ -182,6 +198,10 @@ def build_parser():
     a("--target-std", type=positive(float), default=0.2, help="matd3: target policy smoothing noise")
     a("--target-clip", type=positive(float), default=0.5, help="matd3: clip of the smoothing noise")
     a("--policy-delay", type=positive(int), default=2, help="matd3: critic updates per actor and target update")
+
+
+def replay_arguments(a):
+    """The replay strategies' flags: PC-PER's controller, window and refresh, PER, IS, ReF-ER."""
     a("--zeta-target", type=positive(float), default=None,
       help=f"PC-PER target drift (default: the paper's 0.04; {CONSISTENCY_TARGET} with --controller consistency)")
     a("--controller", choices=list(CONTROLLERS), default="paper",
@@ -216,16 +236,6 @@ def build_parser():
     a("--refer-beta0", type=float, default=0.3, help="ReF-ER: initial beta, in [0, 1]")
     a("--strict-window", action="store_true",
       help="drop batch rows whose fresh drift is above zeta_eff (Definition 1 exactly); logs the fraction dropped")
-    a("--device", default="cpu", help="torch device: cpu, or cuda (cuda:N) when present")
-    a("--threads", type=positive(int), default=None,
-      help=f"torch CPU threads (default: a single run every core it may use, at most {THREAD_CAP}; a grid 1 per worker)")
-    a("--runs-dir", default="runs", help="where run folders go")
-    a("--resume", metavar="RUN_DIR", default=None,
-      help="continue the run in RUN_DIR from its checkpoint (or start it over there if it has none); "
-           f"only {', '.join(RESUME_FLAGS)} may be given with it")
-    a("--stop-at", type=positive(int), default=None, help="stop cleanly after this step, as Ctrl-C would; resumable")
-    a("--no-progress", dest="progress", action="store_false", help="no progress bar")
-    return p
 
 
 def check_args(parser, args):
