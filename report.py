@@ -578,10 +578,11 @@ def noise_main(argv):
 
 # --- a pre-registered test: python run.py report confirm RUNS_DIR --ours NAME --primary NAME ... ----
 
-def confirm_markdown(runs, ours, primary, secondary, level=LEVEL):
+def confirm_markdown(runs, ours, primary, secondary, curve, level=LEVEL):
     """The confirmatory test: ours against primary on the final return, Welch alone (H1); then
-    ours against each of secondary on the final return and ours against primary on the curve
-    mean, Holm's step-down correction among those. runs: load_runs' runs of one task and budget."""
+    ours against each of secondary on the final return and, with curve, ours against primary on
+    the curve mean, Holm's step-down correction among those. runs: load_runs' runs of one task
+    and budget."""
     table, unfinished, _ = cells(runs)
     if len(table) != 1:
         raise SystemExit(f"report confirm: expected the runs of one task and budget; got {sorted(table)}")
@@ -607,7 +608,10 @@ def confirm_markdown(runs, ours, primary, secondary, level=LEVEL):
               f"{welch_power(diff, sd, len(a), len(b), level):.2f}; the difference it detects with 80 % power: "
               f"{detectable(sd, len(a), len(b), level):.2f}.", ""]
     tests = [(f"{ours} against {s}, final return", value(ours, "final"), value(s, "final")) for s in secondary]
-    tests.append((f"{ours} against {primary}, curve mean", value(ours, "curve"), value(primary, "curve")))
+    if curve:
+        tests.append((f"{ours} against {primary}, curve mean", value(ours, "curve"), value(primary, "curve")))
+    if not tests:
+        return "\n".join(lines) + "\n"
     pvalues = np.array([welch(x, y, level)[0] for _, x, y in tests])
     adjusted, levels = holm_levels(pvalues, level)
     lines.append("Secondary comparisons, Welch's test with Holm's step-down correction among them:")
@@ -630,6 +634,7 @@ def confirm_main(argv):
     p.add_argument("--ours", required=True, help="the configuration tested, as the table names it")
     p.add_argument("--primary", required=True, help="the configuration of the primary hypothesis")
     p.add_argument("--secondary", action="append", default=[], help="a configuration for a secondary comparison")
+    p.add_argument("--curve", action="store_true", help="also compare ours and primary on the curve mean (secondary)")
     p.add_argument("--out", required=True, metavar="FILE.md", help="where to write the result")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     a = p.parse_args(argv)
@@ -637,7 +642,7 @@ def confirm_main(argv):
         p.error(f"{a.runs_dir}: not a folder")
     if os.path.exists(a.out) and not a.overwrite:
         p.error(f"--out {a.out} exists already: give another, or --overwrite")
-    text = confirm_markdown(load_runs(a.runs_dir), a.ours, a.primary, a.secondary)
+    text = confirm_markdown(load_runs(a.runs_dir), a.ours, a.primary, a.secondary, a.curve)
     with open(a.out, "w") as f:
         f.write(text)
     print(text, end="")

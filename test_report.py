@@ -298,7 +298,9 @@ def test_confirm_tests_the_primary_alone_and_holm_among_the_secondary(tmp_path):
         fake_run(tmp_path, "spread", "pcper", seed, [-30, -15 - 0.5 * seed])
         fake_run(tmp_path, "spread", "per", seed, [-30, -18 - 0.5 * seed])
         fake_run(tmp_path, "spread", "uniform", seed, [-30, -15.5 - 0.5 * seed])
-    text = report.confirm_markdown(report.load_runs(tmp_path), "pcper", "per", ["uniform"])
+    text = report.confirm_markdown(report.load_runs(tmp_path), "pcper", "per", ["uniform"], curve=True)
     assert "**H1**, pcper against per, final return: +3.00" in text and "(two-sided, alone): better (n = 6 vs 6)" in text
     assert "- pcper against uniform, final return: +0.50" in text and "- pcper against per, curve mean: +1.50" in text
     assert text.count("Holm") >= 3
+    alone = report.confirm_markdown(report.load_runs(tmp_path), "pcper", "per", [], curve=False)
+    assert "**H1**" in alone and "Secondary" not in alone
