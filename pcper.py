@@ -31,6 +31,9 @@ priority inside the current window. A draw picks a top node by one small cumsum,
 a row inside its block; moving zeta by a rung adds or drops one bucket's block sums. Rungs off the
 tabulated ladder (reachable only with the safeguards off) use the reference functions, exactly.
 
+The file reads in the paper's order: the pure functions, the ladder and the two indexes,
+`ReplayBuffer`, and last the checks and packing helpers its public methods call.
+
 Safeguards beyond Algorithm 1 (each can be switched off; the README's "Departures" says why):
   * `clamp_zeta`: zeta is kept within the drift buckets that hold rows, where moving it changes the
     window. The paper's open-loop rule otherwise runs zeta off to 0 or infinity in a few dozen steps.
@@ -626,239 +629,6 @@ class Batch:
     weights: np.ndarray
 
 
-def _check_int(name, value, low):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}; got {value!r}")
-    return int(value)
-
-
-def _agent_sizes(name, dims):
-    """obs_dims or act_dims as a list of ints >= 1: one int (one agent) or a list of them."""
-    if isinstance(dims, (int, np.integer)) and not isinstance(dims, bool):
-        dims = [dims]
-    if not isinstance(dims, (list, tuple)) or not all(
-            isinstance(d, (int, np.integer)) and not isinstance(d, bool) and d >= 1 for d in dims):
-        raise ValueError(f"{name} must be an int >= 1 (one agent) or a list of them (one per agent); got {dims!r}")
-    return [int(d) for d in dims]
-
-
-def _check_settings(strategy, kind, obs_dims, act_dims, zeta_target, kappa, alpha, eps, beta0, refresh_rows, index,
-                    controller, window_frac):
-    """ReplayBuffer's settings that are not plain counts; a ValueError names the first bad one."""
-    for name, value, allowed in (("strategy", strategy, STRATEGIES), ("kind", kind, POLICY_KINDS),
-                                 ("index", index, INDEXES), ("controller", controller, CONTROLLERS)):
-        if value not in allowed:
-            raise ValueError(f"{name} must be one of {list(allowed)}; got {value!r}")
-    if not (isinstance(window_frac, (int, float)) and 0 < window_frac <= 1):
-        raise ValueError(f"window_frac must be in (0, 1]; got {window_frac!r}")
-    if len(obs_dims) != len(act_dims) or not len(obs_dims):
-        raise ValueError(f"obs_dims and act_dims must list the same N >= 1 agents; "
-                         f"got {len(obs_dims)} and {len(act_dims)}")
-    for name, value, ok, rule in (("kappa", kappa, lambda v: v > 1, "> 1"),
-                                  ("zeta_target", zeta_target, lambda v: v > 0, "> 0"),
-                                  ("alpha", alpha, lambda v: v >= 0, ">= 0"),
-                                  ("eps", eps, lambda v: v > 0, "> 0")):
-        if not isinstance(value, (int, float, np.number)) or not np.isfinite(value) or not ok(value):
-            raise ValueError(f"{name} must be a finite number {rule}; got {value!r}")
-    if beta0 is not None and not (isinstance(beta0, (int, float)) and 0 <= beta0 <= 1):
-        raise ValueError(f"beta0 must be None (off) or in [0, 1]; got {beta0!r}")
-    if refresh_rows != "all":
-        _check_int("refresh_rows (or 'all')", refresh_rows, 0)
-    if STRATEGIES[strategy]["prioritized"] and np.float32(eps) ** np.float32(alpha) < _TINY:
-        # a row with zero TD error would get priority 0 in float32: it could never be drawn
-        raise ValueError(f"alpha={alpha} and eps={eps} give the smallest priority eps**alpha = "
-                         f"{eps ** alpha:.3g}, below float32's smallest normal number ({_TINY:.3g}); "
-                         "use a larger eps or a smaller alpha")
-
-
-def _layout(obs_dims, act_dims, state_dim, kind):
-    """Where each field sits in a row's float32 record: {field: columns}, and per-agent columns of
-    each per-agent field {field: [slice per agent]}. Each field holds all agents side by side
-    (obs_0 | obs_1 | ...), so drift over all agents is one vectorised pass; the snapshot fields come
-    last, side by side."""
-    n = len(obs_dims)
-    per_agent = {"obs": obs_dims, "next_obs": obs_dims, "act": act_dims}
-    per_agent.update({key: act_dims for key in POLICY_KINDS[kind][0]})
-    widths = dict(obs=sum(obs_dims), next_obs=sum(obs_dims), act=sum(act_dims), rew=n, state=state_dim or 0,
-                  next_state=state_dim or 0, terminated=1)
-    widths.update({key: sum(act_dims) for key in POLICY_KINDS[kind][0]})
-    field, start = {}, 0
-    for name, width in widths.items():
-        field[name] = slice(start, start + width)
-        start += width
-    agents = {}
-    for name, dims in per_agent.items():
-        edges = field[name].start + np.cumsum([0] + list(dims))
-        agents[name] = [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
-    return field, agents, start
-
-
-def _array(name, x):
-    """x as a NumPy array; a tensor that still carries a graph is refused by name, not by torch."""
-    if getattr(x, "requires_grad", False):
-        raise ValueError(f"{name} is a tensor that requires grad: pass it .detach() (the buffer stores values)")
-    return np.asarray(x)
-
-
-def _rows(name, x, width, n):
-    """x as an (n, width) array, its shape checked; one row may come as (width,)."""
-    a = _array(name, x)
-    if a.shape != (n, width) and not (n == 1 and a.shape == (width,)):
-        raise ValueError(f"{name} must have shape ({n}, {width}); got {a.shape}")
-    return a.reshape(n, width)
-
-
-def _per_agent(name, xs, dims, n):
-    """A per-agent list of arrays, their shapes checked: the list of (n, dims[i]) arrays (one row
-    may come as (dims[i],))."""
-    if not isinstance(xs, (list, tuple)) or len(xs) != len(dims):
-        got = f"{type(xs).__name__} of length {len(xs)}" if hasattr(xs, "__len__") else type(xs).__name__
-        raise ValueError(f"{name} must be a list of {len(dims)} per-agent arrays; got {got}")
-    return [_rows(f"{name}[{i}]", x, d, n) for i, (x, d) in enumerate(zip(xs, dims))]
-
-
-def _snapshot(name, psi, act_dims, n, keys, kind):
-    """A per-agent list of snapshot dicts, checked: {key: per-agent list of (n, A_i) arrays}."""
-    if not isinstance(psi, (list, tuple)) or len(psi) != len(act_dims):
-        raise ValueError(f"{name} must be a list of {len(act_dims)} per-agent dicts")
-    for i, p in enumerate(psi):
-        missing = [k for k in keys if not isinstance(p, dict) or k not in p]
-        if missing:
-            raise ValueError(f"{name}[{i}] must be a dict with keys {list(keys)} for kind {kind!r}; "
-                             f"missing {missing}")
-    return {k: _per_agent(f"{name}[.][{k!r}]", [p[k] for p in psi], act_dims, n) for k in keys}
-
-
-def _drift_side_by_side(old, columns, new, kind, act_starts):
-    """policy_drift with every agent's snapshot side by side: old (n, width) float64 holds the
-    snapshot fields at `columns`; new {key: (n, sum A_i)} float64. Returns C(tau) (n,)."""
-    n_agents = len(act_starts)
-    if kind == "gaussian":
-        # every term is one action dimension's KL (times 2), >= 0 but for rounding: clipped there, a
-        # row's sum over all agents' dimensions is 2N C(tau), with no per-agent pass
-        terms = _twice_kl_terms(old[:, columns["mean"]], old[:, columns["log_std"]], new["mean"], new["log_std"])
-        return np.maximum(terms, 0.0, out=terms).sum(axis=1) * (0.5 / n_agents)
-    diff = old[:, columns["mu"]] - new["mu"]
-    per_agent = np.sqrt(np.add.reduceat(diff * diff, act_starts, axis=1))
-    return per_agent.sum(axis=1) * (1.0 / n_agents)
-
-
-def _pack(field, obs_dims, act_dims, state_dim, kind, t):
-    """Transitions t (add's arguments, by name) checked and packed into float32 records
-    (n, record width)."""
-    term = _array("terminated", t["terminated"])
-    if term.ndim > 1 or not ((term == 0) | (term == 1)).all():
-        raise ValueError(f"terminated must be a boolean (0/1) or (n,) of them; got {term!r:.80}")
-    n = 1 if term.ndim == 0 else len(term)
-    if n < 1:
-        raise ValueError("add needs at least one transition; terminated is empty")
-    sizes = (("rew", len(obs_dims)),) + ((("state", state_dim), ("next_state", state_dim)) if state_dim else ())
-    for name in ("state", "next_state"):
-        if not state_dim and t[name] is not None:
-            raise ValueError(f"{name} must be None: this buffer was made with state_dim=None (no state)")
-    parts = {name: [_rows(name, t[name], size, n)] for name, size in sizes}
-    parts.update({name: [] for name in ("state", "next_state") if not state_dim})
-    parts["terminated"] = [term.reshape(n, 1)]
-    parts.update({name: _per_agent(name, t[name], dims, n)
-                  for name, dims in (("obs", obs_dims), ("next_obs", obs_dims), ("act", act_dims))})
-    parts.update(_snapshot("psi", t["psi"], act_dims, n, POLICY_KINDS[kind][0], kind))
-    # one copy in the record's field order, then one pass over the packed rows (values beyond
-    # float32's range are inf here too); only a bad batch pays for finding the field to name
-    try:
-        row = np.concatenate([x for name in field for x in parts[name]], axis=1, dtype=np.float32)
-    except (TypeError, ValueError) as e:  # a field of strings or objects
-        raise ValueError(f"every field of a transition must be numeric: {e}") from None
-    if not np.isfinite(row).all():
-        bad = next(name for name, cols in field.items() if not np.isfinite(row[:, cols]).all())
-        raise ValueError(f"{'psi[.][' + repr(bad) + ']' if bad in POLICY_KINDS[kind][0] else bad} contains NaN or inf")
-    act = row[:, field["act"]]
-    if act.min() < -1 or act.max() > 1:
-        raise ValueError(f"act must lie in [-1, 1], the actor's range (rescale to the env's box outside the "
-                         f"buffer); got values in [{act.min():.3g}, {act.max():.3g}]")
-    return row
-
-
-def _refresh_call(psi_fn, joint, single, n_agents):
-    """refresh_drift's psi_fn as obs (per-agent list) -> what update takes as psi_new (a per-agent
-    list of psi dicts, or one dict for a one-agent buffer), its output checked, so that a wrong
-    function is named as refresh_drift's psi_fn."""
-    params = inspect.signature(psi_fn).parameters.values()
-    takes = sum(p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) for p in params)
-    varargs = any(p.kind == p.VAR_POSITIONAL for p in params)
-    wanted = 1 if (single or joint) else 2
-    if not varargs and takes != wanted:
-        forms = ("psi_fn(obs) for one agent" if single else
-                 "psi_fn(per-agent list of obs) with joint=True, or psi_fn(agent, obs) without")
-        raise ValueError(f"refresh_drift: psi_fn takes {takes} argument(s); it must be {forms}")
-
-    def returned(out, what):
-        if single or not joint:
-            if not isinstance(out, dict):
-                raise ValueError(f"refresh_drift: psi_fn{what} must return a psi dict; got {type(out).__name__}")
-            return out
-        if not isinstance(out, (list, tuple)) or len(out) != n_agents:
-            raise ValueError(f"refresh_drift: psi_fn(obs) with joint=True must return a list of {n_agents} "
-                             f"per-agent psi dicts; got {type(out).__name__}")
-        return out
-    if single:  # one dict, as update takes it from a one-agent buffer
-        return lambda obs: returned(psi_fn(obs[0]), "(obs)")
-    if joint:
-        return lambda obs: returned(psi_fn(obs), "")
-    return lambda obs: [returned(psi_fn(i, o), "(agent, obs)") for i, o in enumerate(obs)]
-
-
-def _one_row_pieces(field, kind, t):
-    """The pieces of one transition t in the record's field order (per-agent fields agent by agent)."""
-    per_agent = {"obs": t["obs"], "next_obs": t["next_obs"], "act": t["act"]}
-    pieces = []
-    for name in field:
-        if name in per_agent:
-            pieces += per_agent[name]
-        elif name in POLICY_KINDS[kind][0]:
-            pieces += [p[name] for p in t["psi"]]
-        elif t[name] is not None:
-            pieces.append(t[name])
-    return pieces
-
-
-def _one_row_sizes(field, obs_dims, act_dims, n_agents):
-    """The size of each piece _one_row_pieces gives, for the record's layout."""
-    sizes = {"obs": obs_dims, "next_obs": obs_dims, "act": act_dims}
-    out = []
-    for name, cols in field.items():
-        out += sizes.get(name, act_dims if name not in ("rew", "state", "next_state", "terminated") else
-                         [cols.stop - cols.start] if cols.stop > cols.start else [])
-    return out
-
-
-def _pack_one(field, sizes, kind, t):
-    """One transition packed into a (1, record width) float32 record, or None when it is not plainly
-    one well-formed row (then _pack checks it and names the problem)."""
-    term = t["terminated"]
-    if not isinstance(term, (bool, np.bool_)) and not (isinstance(term, (int, np.integer)) and term in (0, 1)):
-        return None
-    try:
-        pieces = [np.ravel(np.asarray(x, np.float32)) for x in _one_row_pieces(field, kind, t)]
-    except Exception:  # ragged lists, strings, tensors with a graph, missing keys: _pack says which
-        return None
-    if len(pieces) != len(sizes) or any(len(p) != s for p, s in zip(pieces, sizes)):
-        return None
-    row = np.concatenate(pieces)[None, :]
-    act = row[:, field["act"]]
-    if not np.isfinite(row).all() or act.min() < -1 or act.max() > 1:
-        return None
-    return row
-
-
-def _check_idx(idx, size):
-    idx = np.asarray(idx)
-    if idx.ndim != 1 or not (idx.dtype.kind in "iu" or idx.size == 0):
-        raise ValueError(f"idx must be a 1-d integer array; got {idx.dtype} of shape {idx.shape}")
-    if idx.size and (idx.min() < 0 or idx.max() >= size):
-        raise ValueError(f"idx must lie in [0, {size}) (the rows stored); got values in [{idx.min()}, {idx.max()}]")
-    return idx.astype(np.int64, copy=False)
-
-
 class ReplayBuffer:
     """A FIFO replay buffer for N agents that implements every strategy's sampling.
 
@@ -1330,3 +1100,240 @@ class ReplayBuffer:
         """Bytes held by the buffer's arrays (the float32 `record` is the raw payload)."""
         arrays = [self.record, self.drift, self._stamps, self._slot, self._far_count]
         return sum(a.nbytes for a in arrays) + self.index.nbytes() + (self.far.nbytes if self.far is not None else 0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Checks and packing: what ReplayBuffer's public methods call to validate and lay out their input
+# ---------------------------------------------------------------------------------------------
+
+def _check_int(name, value, low):
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}; got {value!r}")
+    return int(value)
+
+
+def _agent_sizes(name, dims):
+    """obs_dims or act_dims as a list of ints >= 1: one int (one agent) or a list of them."""
+    if isinstance(dims, (int, np.integer)) and not isinstance(dims, bool):
+        dims = [dims]
+    if not isinstance(dims, (list, tuple)) or not all(
+            isinstance(d, (int, np.integer)) and not isinstance(d, bool) and d >= 1 for d in dims):
+        raise ValueError(f"{name} must be an int >= 1 (one agent) or a list of them (one per agent); got {dims!r}")
+    return [int(d) for d in dims]
+
+
+def _check_settings(strategy, kind, obs_dims, act_dims, zeta_target, kappa, alpha, eps, beta0, refresh_rows, index,
+                    controller, window_frac):
+    """ReplayBuffer's settings that are not plain counts; a ValueError names the first bad one."""
+    for name, value, allowed in (("strategy", strategy, STRATEGIES), ("kind", kind, POLICY_KINDS),
+                                 ("index", index, INDEXES), ("controller", controller, CONTROLLERS)):
+        if value not in allowed:
+            raise ValueError(f"{name} must be one of {list(allowed)}; got {value!r}")
+    if not (isinstance(window_frac, (int, float)) and 0 < window_frac <= 1):
+        raise ValueError(f"window_frac must be in (0, 1]; got {window_frac!r}")
+    if len(obs_dims) != len(act_dims) or not len(obs_dims):
+        raise ValueError(f"obs_dims and act_dims must list the same N >= 1 agents; "
+                         f"got {len(obs_dims)} and {len(act_dims)}")
+    for name, value, ok, rule in (("kappa", kappa, lambda v: v > 1, "> 1"),
+                                  ("zeta_target", zeta_target, lambda v: v > 0, "> 0"),
+                                  ("alpha", alpha, lambda v: v >= 0, ">= 0"),
+                                  ("eps", eps, lambda v: v > 0, "> 0")):
+        if not isinstance(value, (int, float, np.number)) or not np.isfinite(value) or not ok(value):
+            raise ValueError(f"{name} must be a finite number {rule}; got {value!r}")
+    if beta0 is not None and not (isinstance(beta0, (int, float)) and 0 <= beta0 <= 1):
+        raise ValueError(f"beta0 must be None (off) or in [0, 1]; got {beta0!r}")
+    if refresh_rows != "all":
+        _check_int("refresh_rows (or 'all')", refresh_rows, 0)
+    if STRATEGIES[strategy]["prioritized"] and np.float32(eps) ** np.float32(alpha) < _TINY:
+        # a row with zero TD error would get priority 0 in float32: it could never be drawn
+        raise ValueError(f"alpha={alpha} and eps={eps} give the smallest priority eps**alpha = "
+                         f"{eps ** alpha:.3g}, below float32's smallest normal number ({_TINY:.3g}); "
+                         "use a larger eps or a smaller alpha")
+
+
+def _layout(obs_dims, act_dims, state_dim, kind):
+    """Where each field sits in a row's float32 record: {field: columns}, and per-agent columns of
+    each per-agent field {field: [slice per agent]}. Each field holds all agents side by side
+    (obs_0 | obs_1 | ...), so drift over all agents is one vectorised pass; the snapshot fields come
+    last, side by side."""
+    n = len(obs_dims)
+    per_agent = {"obs": obs_dims, "next_obs": obs_dims, "act": act_dims}
+    per_agent.update({key: act_dims for key in POLICY_KINDS[kind][0]})
+    widths = dict(obs=sum(obs_dims), next_obs=sum(obs_dims), act=sum(act_dims), rew=n, state=state_dim or 0,
+                  next_state=state_dim or 0, terminated=1)
+    widths.update({key: sum(act_dims) for key in POLICY_KINDS[kind][0]})
+    field, start = {}, 0
+    for name, width in widths.items():
+        field[name] = slice(start, start + width)
+        start += width
+    agents = {}
+    for name, dims in per_agent.items():
+        edges = field[name].start + np.cumsum([0] + list(dims))
+        agents[name] = [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
+    return field, agents, start
+
+
+def _array(name, x):
+    """x as a NumPy array; a tensor that still carries a graph is refused by name, not by torch."""
+    if getattr(x, "requires_grad", False):
+        raise ValueError(f"{name} is a tensor that requires grad: pass it .detach() (the buffer stores values)")
+    return np.asarray(x)
+
+
+def _rows(name, x, width, n):
+    """x as an (n, width) array, its shape checked; one row may come as (width,)."""
+    a = _array(name, x)
+    if a.shape != (n, width) and not (n == 1 and a.shape == (width,)):
+        raise ValueError(f"{name} must have shape ({n}, {width}); got {a.shape}")
+    return a.reshape(n, width)
+
+
+def _per_agent(name, xs, dims, n):
+    """A per-agent list of arrays, their shapes checked: the list of (n, dims[i]) arrays (one row
+    may come as (dims[i],))."""
+    if not isinstance(xs, (list, tuple)) or len(xs) != len(dims):
+        got = f"{type(xs).__name__} of length {len(xs)}" if hasattr(xs, "__len__") else type(xs).__name__
+        raise ValueError(f"{name} must be a list of {len(dims)} per-agent arrays; got {got}")
+    return [_rows(f"{name}[{i}]", x, d, n) for i, (x, d) in enumerate(zip(xs, dims))]
+
+
+def _snapshot(name, psi, act_dims, n, keys, kind):
+    """A per-agent list of snapshot dicts, checked: {key: per-agent list of (n, A_i) arrays}."""
+    if not isinstance(psi, (list, tuple)) or len(psi) != len(act_dims):
+        raise ValueError(f"{name} must be a list of {len(act_dims)} per-agent dicts")
+    for i, p in enumerate(psi):
+        missing = [k for k in keys if not isinstance(p, dict) or k not in p]
+        if missing:
+            raise ValueError(f"{name}[{i}] must be a dict with keys {list(keys)} for kind {kind!r}; "
+                             f"missing {missing}")
+    return {k: _per_agent(f"{name}[.][{k!r}]", [p[k] for p in psi], act_dims, n) for k in keys}
+
+
+def _drift_side_by_side(old, columns, new, kind, act_starts):
+    """policy_drift with every agent's snapshot side by side: old (n, width) float64 holds the
+    snapshot fields at `columns`; new {key: (n, sum A_i)} float64. Returns C(tau) (n,)."""
+    n_agents = len(act_starts)
+    if kind == "gaussian":
+        # every term is one action dimension's KL (times 2), >= 0 but for rounding: clipped there, a
+        # row's sum over all agents' dimensions is 2N C(tau), with no per-agent pass
+        terms = _twice_kl_terms(old[:, columns["mean"]], old[:, columns["log_std"]], new["mean"], new["log_std"])
+        return np.maximum(terms, 0.0, out=terms).sum(axis=1) * (0.5 / n_agents)
+    diff = old[:, columns["mu"]] - new["mu"]
+    per_agent = np.sqrt(np.add.reduceat(diff * diff, act_starts, axis=1))
+    return per_agent.sum(axis=1) * (1.0 / n_agents)
+
+
+def _pack(field, obs_dims, act_dims, state_dim, kind, t):
+    """Transitions t (add's arguments, by name) checked and packed into float32 records
+    (n, record width)."""
+    term = _array("terminated", t["terminated"])
+    if term.ndim > 1 or not ((term == 0) | (term == 1)).all():
+        raise ValueError(f"terminated must be a boolean (0/1) or (n,) of them; got {term!r:.80}")
+    n = 1 if term.ndim == 0 else len(term)
+    if n < 1:
+        raise ValueError("add needs at least one transition; terminated is empty")
+    sizes = (("rew", len(obs_dims)),) + ((("state", state_dim), ("next_state", state_dim)) if state_dim else ())
+    for name in ("state", "next_state"):
+        if not state_dim and t[name] is not None:
+            raise ValueError(f"{name} must be None: this buffer was made with state_dim=None (no state)")
+    parts = {name: [_rows(name, t[name], size, n)] for name, size in sizes}
+    parts.update({name: [] for name in ("state", "next_state") if not state_dim})
+    parts["terminated"] = [term.reshape(n, 1)]
+    parts.update({name: _per_agent(name, t[name], dims, n)
+                  for name, dims in (("obs", obs_dims), ("next_obs", obs_dims), ("act", act_dims))})
+    parts.update(_snapshot("psi", t["psi"], act_dims, n, POLICY_KINDS[kind][0], kind))
+    # one copy in the record's field order, then one pass over the packed rows (values beyond
+    # float32's range are inf here too); only a bad batch pays for finding the field to name
+    try:
+        row = np.concatenate([x for name in field for x in parts[name]], axis=1, dtype=np.float32)
+    except (TypeError, ValueError) as e:  # a field of strings or objects
+        raise ValueError(f"every field of a transition must be numeric: {e}") from None
+    if not np.isfinite(row).all():
+        bad = next(name for name, cols in field.items() if not np.isfinite(row[:, cols]).all())
+        raise ValueError(f"{'psi[.][' + repr(bad) + ']' if bad in POLICY_KINDS[kind][0] else bad} contains NaN or inf")
+    act = row[:, field["act"]]
+    if act.min() < -1 or act.max() > 1:
+        raise ValueError(f"act must lie in [-1, 1], the actor's range (rescale to the env's box outside the "
+                         f"buffer); got values in [{act.min():.3g}, {act.max():.3g}]")
+    return row
+
+
+def _refresh_call(psi_fn, joint, single, n_agents):
+    """refresh_drift's psi_fn as obs (per-agent list) -> what update takes as psi_new (a per-agent
+    list of psi dicts, or one dict for a one-agent buffer), its output checked, so that a wrong
+    function is named as refresh_drift's psi_fn."""
+    params = inspect.signature(psi_fn).parameters.values()
+    takes = sum(p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) for p in params)
+    varargs = any(p.kind == p.VAR_POSITIONAL for p in params)
+    wanted = 1 if (single or joint) else 2
+    if not varargs and takes != wanted:
+        forms = ("psi_fn(obs) for one agent" if single else
+                 "psi_fn(per-agent list of obs) with joint=True, or psi_fn(agent, obs) without")
+        raise ValueError(f"refresh_drift: psi_fn takes {takes} argument(s); it must be {forms}")
+
+    def returned(out, what):
+        if single or not joint:
+            if not isinstance(out, dict):
+                raise ValueError(f"refresh_drift: psi_fn{what} must return a psi dict; got {type(out).__name__}")
+            return out
+        if not isinstance(out, (list, tuple)) or len(out) != n_agents:
+            raise ValueError(f"refresh_drift: psi_fn(obs) with joint=True must return a list of {n_agents} "
+                             f"per-agent psi dicts; got {type(out).__name__}")
+        return out
+    if single:  # one dict, as update takes it from a one-agent buffer
+        return lambda obs: returned(psi_fn(obs[0]), "(obs)")
+    if joint:
+        return lambda obs: returned(psi_fn(obs), "")
+    return lambda obs: [returned(psi_fn(i, o), "(agent, obs)") for i, o in enumerate(obs)]
+
+
+def _one_row_pieces(field, kind, t):
+    """The pieces of one transition t in the record's field order (per-agent fields agent by agent)."""
+    per_agent = {"obs": t["obs"], "next_obs": t["next_obs"], "act": t["act"]}
+    pieces = []
+    for name in field:
+        if name in per_agent:
+            pieces += per_agent[name]
+        elif name in POLICY_KINDS[kind][0]:
+            pieces += [p[name] for p in t["psi"]]
+        elif t[name] is not None:
+            pieces.append(t[name])
+    return pieces
+
+
+def _one_row_sizes(field, obs_dims, act_dims, n_agents):
+    """The size of each piece _one_row_pieces gives, for the record's layout."""
+    sizes = {"obs": obs_dims, "next_obs": obs_dims, "act": act_dims}
+    out = []
+    for name, cols in field.items():
+        out += sizes.get(name, act_dims if name not in ("rew", "state", "next_state", "terminated") else
+                         [cols.stop - cols.start] if cols.stop > cols.start else [])
+    return out
+
+
+def _pack_one(field, sizes, kind, t):
+    """One transition packed into a (1, record width) float32 record, or None when it is not plainly
+    one well-formed row (then _pack checks it and names the problem)."""
+    term = t["terminated"]
+    if not isinstance(term, (bool, np.bool_)) and not (isinstance(term, (int, np.integer)) and term in (0, 1)):
+        return None
+    try:
+        pieces = [np.ravel(np.asarray(x, np.float32)) for x in _one_row_pieces(field, kind, t)]
+    except Exception:  # ragged lists, strings, tensors with a graph, missing keys: _pack says which
+        return None
+    if len(pieces) != len(sizes) or any(len(p) != s for p, s in zip(pieces, sizes)):
+        return None
+    row = np.concatenate(pieces)[None, :]
+    act = row[:, field["act"]]
+    if not np.isfinite(row).all() or act.min() < -1 or act.max() > 1:
+        return None
+    return row
+
+
+def _check_idx(idx, size):
+    idx = np.asarray(idx)
+    if idx.ndim != 1 or not (idx.dtype.kind in "iu" or idx.size == 0):
+        raise ValueError(f"idx must be a 1-d integer array; got {idx.dtype} of shape {idx.shape}")
+    if idx.size and (idx.min() < 0 or idx.max() >= size):
+        raise ValueError(f"idx must lie in [0, {size}) (the rows stored); got values in [{idx.min()}, {idx.max()}]")
+    return idx.astype(np.int64, copy=False)
