@@ -696,7 +696,7 @@ class ReplayBuffer:
         self._psi_in_columns = {k: slice(self._field[k].start - self._psi_columns.start,
                                          self._field[k].stop - self._psi_columns.start) for k in keys}
         self._act_starts = np.cumsum([0] + self.act_dims[:-1])
-        self._one_row_sizes = _one_row_sizes(self._field, self.obs_dims, self.act_dims, self.n_agents)
+        self._one_row_sizes = _one_row_sizes(self._field, self.obs_dims, self.act_dims)
         self.drift = np.zeros(self.capacity, np.float32)  # the cached C(tau) per row
         # per row: insertion count (for replay age) and update count when its drift was computed
         # (staleness), side by side so a batch's logging figures cost one gather
@@ -1301,13 +1301,18 @@ def _one_row_pieces(field, kind, t):
     return pieces
 
 
-def _one_row_sizes(field, obs_dims, act_dims, n_agents):
-    """The size of each piece _one_row_pieces gives, for the record's layout."""
-    sizes = {"obs": obs_dims, "next_obs": obs_dims, "act": act_dims}
+def _one_row_sizes(field, obs_dims, act_dims):
+    """The size of each piece _one_row_pieces gives, for the record's layout: per agent for the
+    per-agent fields and the snapshot, one piece for each other field that has columns."""
+    per_agent = {"obs": obs_dims, "next_obs": obs_dims, "act": act_dims}
     out = []
     for name, cols in field.items():
-        out += sizes.get(name, act_dims if name not in ("rew", "state", "next_state", "terminated") else
-                         [cols.stop - cols.start] if cols.stop > cols.start else [])
+        if name in per_agent:
+            out += per_agent[name]
+        elif name not in ("rew", "state", "next_state", "terminated"):  # a snapshot field
+            out += act_dims
+        elif cols.stop > cols.start:
+            out.append(cols.stop - cols.start)
     return out
 
 
