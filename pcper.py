@@ -822,15 +822,13 @@ class ReplayBuffer:
                 raise ValueError(f"td_error up to {td.max():.3g} with alpha={self.alpha} gives a priority "
                                  "beyond float32's range: nothing was written")
             self.max_priority = max(self.max_priority, float(priority.max()))
-        if drift is not None:
-            # a row drawn twice gets the same drift (same snapshot, same policy); a windowed buffer
-            # caches at most the ladder's top radius, so that the top rung's window holds every row
-            if self.windowed:
-                np.minimum(drift, self.ladder.top, out=drift)
+        if drift is not None:  # pc, pcper
+            # a row drawn twice gets the same drift (same snapshot, same policy); the cache holds at
+            # most the ladder's top radius, so that the top rung's window holds every row
+            np.minimum(drift, self.ladder.top, out=drift)
             self.drift[idx] = drift
             self.drift_at[idx] = self.n_updates
-            if self.windowed:
-                self.measured.measure(rows)
+            self.measured.measure(rows)
         if new_priority or new_bucket:  # otherwise nothing the sampler reads has changed
             self.index.set(rows, priority if new_priority else self.priority[rows])
         return drift
