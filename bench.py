@@ -11,7 +11,7 @@ Four parts:
 - masac: the stacked MASAC update against one module per network (oracles.PerAgentMASAC), and
   MATD3's update beside it;
 - cost (the paper's Section IV.C): per training update, each strategy's replay side (everything
-  run.py's Run.learn does besides the MASAC update, plus the step's add) as a fraction of that update,
+  training.py's Run.learn does besides the MASAC update, plus the step's add) as a fraction of that update,
   by buffer size and agent count; the drift refresh's cost and the staleness it leaves; and run.py's
   training loop in steps per second per strategy; and the flat index's pcper iteration against
   the ladder's, by buffer size (also alone: --only flat; the replay side's share at 1e6 rows and 3
@@ -30,6 +30,7 @@ import torch
 
 import report
 import run
+import training
 from masac import MASAC
 from matd3 import MATD3
 from oracles import PerAgentMASAC, random_rows
@@ -337,7 +338,7 @@ def bench_masac(iters, hidden):
 # --- Section IV.C: what each strategy costs a training run ----------------------------------
 
 def make_run(strategy, agents, rows, hidden, refresh_rows=None, refresh_every=None, threads=1):
-    """A run.Run on Simple Spread with `agents` agents and the paper's settings, learning from step 1,
+    """A training.Run on Simple Spread with `agents` agents and the paper's settings, learning from step 1,
     its buffer filled to `rows` rows, on `threads` torch threads (None: run.py's default). It never
     evaluates, logs or checkpoints."""
     never = str(10 ** 12)
@@ -352,7 +353,7 @@ def make_run(strategy, agents, rows, hidden, refresh_rows=None, refresh_every=No
     args.replay = args.replay[0]
     run.check_args(parser, args)
     args.learning_starts = 0  # the buffer is filled below, so training may start at step 1
-    r = run.Run(args, run_dir=None)
+    r = training.Run(args, run_dir=None)
     r.save = lambda: None  # nothing is written
     fill(r.buffer)
     return r
@@ -671,7 +672,7 @@ def bench_eval_share(runs_dir, without_dir, warmup_rows=4):
         with open(os.path.join(d, "timing.csv")) as f:
             return [(int(step), float(seconds)) for step, seconds, _ in (line.split(",") for line in f.readlines()[1:])]
     def finished(d):
-        config = run.read_config(os.path.join(d, "config.json"))
+        config = training.read_config(os.path.join(d, "config.json"))
         return rows(d) and rows(d)[-1][0] == config["steps"]
     runs = [os.path.join(runs_dir, d) for d in sorted(os.listdir(runs_dir)) if "__" in d]
     runs = [d for d in runs if os.path.isfile(os.path.join(d, "timing.csv")) and finished(d)]
@@ -715,7 +716,7 @@ def bench_checkpoint(sizes, capacity, repeats):
         args.replay = args.replay[0]
         run.check_args(parser, args)
         with tempfile.TemporaryDirectory() as folder:
-            r = run.Run(args, folder)
+            r = training.Run(args, folder)
             fill(r.buffer, rows=rows)
             writes, reads = [], []
             for _ in range(repeats):

@@ -212,6 +212,42 @@ def sample_indices(priority, window, batch_size, rng):
     return np.searchsorted(mass, rng.random(batch_size) * mass[-1], side="right")
 
 
+# The refresh schedule and the consistency controller's input (departures; see the module docstring)
+
+def aged_rows(ptr, size, capacity, added):
+    """The distinct rows whose age (rows added since) passed 1, 2, 4, 8, ... while the last `added`
+    rows were added, the newest just before ptr: about log2(size) rows per row added. A row's drift
+    is then measured at no less than half its age, so a new row's placeholder drift 0 lasts one
+    pass, and a narrow window is no recency filter. Returns (m,) int64 rows."""
+    added = min(added, size)
+    powers = 2 ** np.arange(int(math.log2(size)) + 1)
+    ages = np.unique((powers[:, None] + np.arange(added)[None, :]).ravel())  # ages in [p, p + added)
+    return (ptr - ages[ages <= size]) % capacity
+
+
+def round_robin_rows(cursor, m, size):
+    """The sweep's next m of `size` rows from cursor, wrapping: (rows (m,), the next cursor); every
+    row once m >= size."""
+    if m >= size:
+        return np.arange(size), cursor
+    rows = (cursor + np.arange(m)) % size
+    return rows, (int(rows[-1] + 1) % size if m else cursor)
+
+
+def window_median(drift, measured, zeta, median_rows, rng):
+    """The median measured drift inside the window at zeta, over a systematic subset of about
+    median_rows of the rows (0 for a window without a measured row: it widens). drift (n,);
+    measured: (n,) bool, or None when every row is measured."""
+    stride = max(1, len(drift) // median_rows)
+    start = int(rng.integers(stride)) if stride > 1 else 0
+    sub = drift[start::stride]
+    inside = consistency_window(sub, zeta)
+    if measured is not None:
+        inside &= measured[start::stride]
+    inside = sub[inside]
+    return float(np.median(inside)) if len(inside) else 0.0
+
+
 # ---------------------------------------------------------------------------------------------
 # The radii the controller reaches, and the two sampling indexes
 # ---------------------------------------------------------------------------------------------
@@ -646,8 +682,8 @@ class ReplayBuffer:
     written, O(|B|) per sample); both sample from the same distribution. controller: "paper"
     (adapt_radius), "quantile" (quantile_radius with window_frac) or "consistency"
     (consistency_radius). age_refresh: the pass re-measures each row at ages 1, 2, 4, ... first
-    (see _aged_rows), the sweep fills the rest. ladder_steps: rungs per factor kappa (see Ladder; None: 4 for the quantile controller, else 1). seed: int, None or
-    np.random.Generator.
+    (see aged_rows), the sweep fills the rest. ladder_steps: rungs per factor kappa (see Ladder;
+    None: 4 for the quantile controller, else 1). seed: int, None or np.random.Generator.
 
     Per learner update: update_radius; sample; update (the batch's TD error and fresh snapshot);
     refresh_drift.
@@ -668,33 +704,25 @@ class ReplayBuffer:
         obs_dims, act_dims = _agent_sizes("obs_dims", obs_dims), _agent_sizes("act_dims", act_dims)
         _check_settings(strategy, kind, obs_dims, act_dims, zeta_target, kappa, alpha, eps, beta0, refresh_rows, index,
                         controller, window_frac)
-        self.controller, self.window_frac, self.age_refresh = controller, float(window_frac), bool(age_refresh)
         # the quantile controller's window comes within about a tenth of window_frac on 4 rungs per factor
         ladder_steps = (4 if controller == "quantile" else 1) if ladder_steps is None else ladder_steps
-        self.ladder_steps = _check_int("ladder_steps", ladder_steps, 1)
-        self.obs_dims, self.act_dims = obs_dims, act_dims
+        self.capacity, self.ladder_steps, self.beta_steps, self.refresh_every, self.median_rows = (
+            _check_int(name, value, 1) for name, value in (("capacity", capacity), ("ladder_steps", ladder_steps),
+            ("beta_steps", beta_steps), ("refresh_every", refresh_every), ("median_rows", median_rows)))
         self.state_dim = None if state_dim is None else _check_int("state_dim (or None: no state)", state_dim, 1)
-        self.capacity = _check_int("capacity", capacity, 1)
-        self.kind, self.strategy, self.index_kind = kind, strategy, index
-        self.prioritized = STRATEGIES[strategy]["prioritized"]
-        self.windowed = STRATEGIES[strategy]["windowed"]
-        self.zeta_target, self.kappa = float(zeta_target), float(kappa)
-        self.alpha, self.eps = float(alpha), float(eps)
-        self.beta0, self.beta_steps = beta0, _check_int("beta_steps", beta_steps, 1)
         self.min_window = None if min_window is None else _check_int("min_window", min_window, 0)
+        self.obs_dims, self.act_dims, self.n_agents = obs_dims, act_dims, len(obs_dims)
+        self.kind, self.strategy, self.index_kind, self.controller = kind, strategy, index, controller
+        self.prioritized, self.windowed = STRATEGIES[strategy]["prioritized"], STRATEGIES[strategy]["windowed"]
+        self.zeta_target, self.kappa, self.alpha, self.eps = float(zeta_target), float(kappa), float(alpha), float(eps)
+        self.beta0, self.window_frac, self.age_refresh = beta0, float(window_frac), bool(age_refresh)
         self.clamp_zeta, self.refresh_rows = bool(clamp_zeta), refresh_rows
-        self.refresh_every = _check_int("refresh_every", refresh_every, 1)
-        self.median_rows = _check_int("median_rows", median_rows, 1)
         self.rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-        self.n_agents = len(self.obs_dims)
 
         # One float32 record per row, so a batch is one gather.
         self._field, self._agent_slices, width = _layout(self.obs_dims, self.act_dims, self.state_dim, kind)
         self.record = np.zeros((self.capacity, width), np.float32)
-        keys = POLICY_KINDS[kind][0]
-        self._psi_columns = slice(self._field[keys[0]].start, self._field[keys[-1]].stop)
-        self._psi_in_columns = {k: slice(self._field[k].start - self._psi_columns.start,
-                                         self._field[k].stop - self._psi_columns.start) for k in keys}
+        self._psi_columns, self._psi_in_columns = _snapshot_columns(self._field, kind)
         self._act_starts = np.cumsum([0] + self.act_dims[:-1])
         self._one_row_sizes = _one_row_sizes(self._field, self.obs_dims, self.act_dims)
         self.drift = np.zeros(self.capacity, np.float32)  # the cached C(tau) per row
@@ -702,7 +730,7 @@ class ReplayBuffer:
         # (staleness), side by side so a batch's logging figures cost one gather
         self._stamps = np.zeros((self.capacity, 2), np.int64)
         self.added_at, self.drift_at = self._stamps[:, 0], self._stamps[:, 1]
-        self._slot = np.zeros(self.capacity, np.int32)  # scratch for de-duplicating a batch, see _distinct
+        self._slot = np.zeros(self.capacity, np.int32)  # scratch for de-duplicating a batch, see _last_draws
         self.measured = Measured(self.capacity)
         self.ladder = Ladder(self.zeta_target, self.kappa, self.ladder_steps)
         self.index = INDEXES[index](self.capacity, self.ladder if self.windowed else None, self.drift,
@@ -754,19 +782,9 @@ class ReplayBuffer:
         rew a scalar, terminated a bool. Everything is checked before anything is written. New rows
         get drift 0 and the running maximum priority. Returns the (n,) row indices written.
         """
-        if self.single:
-            obs, act, next_obs, psi = [obs], [act], [next_obs], self._agents("psi", psi)
-            rew = np.reshape(_array("rew", rew), (-1, 1))
-        t = dict(obs=obs, act=act, rew=rew, next_obs=next_obs, state=state, next_state=next_state,
-                 terminated=terminated, psi=psi)
-        # one transition (every environment step's add): a quick pack; anything it cannot vouch
-        # for goes through _pack, which names what is wrong
-        row = _pack_one(self._field, self._one_row_sizes, self.kind, t)
-        if row is None:
-            row = _pack(self._field, self.obs_dims, self.act_dims, self.state_dim, self.kind, t)
+        row = _pack_add(self, dict(obs=obs, act=act, rew=rew, next_obs=next_obs, state=state,
+                                   next_state=next_state, terminated=terminated, psi=psi))
         n = len(row)
-        if n > self.capacity:
-            raise ValueError(f"cannot add {n} rows to a buffer of capacity {self.capacity}")
         rows = (self.ptr + np.arange(n)) % self.capacity
         self.record[rows] = row
         if self.far is not None:
@@ -794,19 +812,11 @@ class ReplayBuffer:
         loop serves every strategy at the cost of the strategy it runs.
         """
         idx = _check_idx(idx, self.size)
-        if td_error is not None:
-            td = _array("td_error", td_error).astype(np.float64, copy=False)
-            if td.shape != idx.shape:
-                raise ValueError(f"td_error must have shape {idx.shape} like idx; got {td.shape}")
-            # one pass each way: min is NaN if any entry is, and NaN fails every comparison
-            if td.size and not (td.min() >= 0 and td.max() < np.inf):
-                raise ValueError("td_error must be finite and non-negative (pass |delta|); "
-                                 "it contains NaN, inf or a negative value")
+        td = None if td_error is None else _check_td(td_error, idx)
         drift = None
         if psi_new is not None and self.windowed:  # only pc and pcper read drift
-            new = {k: np.concatenate(parts, axis=1, dtype=np.float64) for k, parts in
-                   _snapshot("psi_new", self._agents("psi_new", psi_new), self.act_dims, len(idx),
-                             POLICY_KINDS[self.kind][1], self.kind).items()}
+            new = _fresh_snapshot(_one_agent("psi_new", psi_new, self.single, self.kind), self.act_dims,
+                                  len(idx), self.kind)
             with np.errstate(invalid="ignore", over="ignore"):  # bad input is reported just below
                 drift = self._drift(idx, new).astype(np.float32)
             # NaN or inf anywhere in psi_new makes its rows' drift NaN or inf: one check on (B,), not
@@ -815,12 +825,9 @@ class ReplayBuffer:
                 raise ValueError("psi_new contains NaN or inf (or values so extreme that the KL "
                                  "overflows): no drift was written")
         new_priority, new_bucket = td_error is not None and self.prioritized, psi_new is not None and self.windowed
-        rows, where = self._distinct(idx) if new_priority or new_bucket else (None, None)
+        rows, where = _last_draws(idx, self._slot) if new_priority or new_bucket else (None, None)
         if new_priority:  # a row drawn twice keeps its last TD error
-            priority = td_priority(td[where], self.alpha, self.eps)
-            if priority.max() > _HUGE:
-                raise ValueError(f"td_error up to {td.max():.3g} with alpha={self.alpha} gives a priority "
-                                 "beyond float32's range: nothing was written")
+            priority = _check_priority(td_priority(td[where], self.alpha, self.eps), td, self.alpha)
             self.max_priority = max(self.max_priority, float(priority.max()))
         if drift is not None:  # pc, pcper
             # a row drawn twice gets the same drift (same snapshot, same policy); the cache holds at
@@ -832,24 +839,6 @@ class ReplayBuffer:
         if new_priority or new_bucket:  # otherwise nothing the sampler reads has changed
             self.index.set(rows, priority if new_priority else self.priority[rows])
         return drift
-
-    def _agents(self, name, psi):
-        """A snapshot argument as the per-agent list the checks read: one agent's dict is wrapped."""
-        if not self.single:
-            return psi
-        if not isinstance(psi, dict):
-            raise ValueError(f"{name} must be a dict of (B, act_dim) arrays with keys {list(POLICY_KINDS[self.kind][1])} "
-                             f"(one agent); got {type(psi).__name__}")
-        return [psi]
-
-    def _distinct(self, idx):
-        """For rows drawn more than once, keep the last draw: the distinct rows (m,) and where in
-        idx (B,) their last draw is (m,). Each draw writes its position into its row's slot; NumPy
-        assigns repeated indices in order, so a row's slot ends up holding its last draw."""
-        draw = np.arange(len(idx), dtype=np.int32)
-        self._slot[idx] = draw
-        last = self._slot[idx] == draw
-        return idx[last], draw[last]
 
     def update_priorities(self, idx, td_error):
         """update(idx, td_error=td_error): idx (B,) rows sampled, td_error (B,) >= 0 their |delta|."""
@@ -878,7 +867,7 @@ class ReplayBuffer:
         far = np.asarray(far, bool)
         if far.shape != (len(idx), self.n_agents):
             raise ValueError(f"far must have shape ({len(idx)}, {self.n_agents}); got {far.shape}")
-        rows, where = self._distinct(idx)
+        rows, where = _last_draws(idx, self._slot)
         far = far[where]
         self._far_count += far.sum(axis=0) - self.far[rows].sum(axis=0)
         self.far[rows] = far
@@ -909,8 +898,14 @@ class ReplayBuffer:
             self._refresh_calls += 1
             if not self.size or self._refresh_calls % self.refresh_every:
                 return
-            aged = self._aged_rows() if self.age_refresh else np.zeros(0, np.int64)
-            rows = np.concatenate([aged, self._round_robin_rows(len(aged))])
+            aged = (aged_rows(self.ptr, self.size, self.capacity, self._added_since_pass) if self.age_refresh
+                    else np.zeros(0, np.int64))
+            self._added_since_pass = 0
+            sweep = np.arange(self.size)
+            if self.refresh_rows != "all":
+                m = max(0, self.refresh_rows * self.refresh_every - len(aged))
+                sweep, self._refresh_cursor = round_robin_rows(self._refresh_cursor, m, self.size)
+            rows = np.concatenate([aged, sweep])
             if not len(rows):
                 return
         rows = _check_idx(rows, self.size)
@@ -918,30 +913,6 @@ class ReplayBuffer:
         for start in range(0, len(rows), 65536):  # chunks bound the policy's memory on huge buffers
             chunk = rows[start:start + 65536]
             self.update_drift(chunk, call([self.record[chunk, sl] for sl in self._agent_slices["obs"]]))
-
-    def _round_robin_rows(self, taken=0):
-        """The next rows of the sweep: refresh_rows * refresh_every of them less the `taken` rows the
-        pass holds already (all of them for "all")."""
-        if self.refresh_rows == "all":
-            return np.arange(self.size)
-        m = max(0, self.refresh_rows * self.refresh_every - taken)
-        if m >= self.size:
-            return np.arange(self.size)
-        rows = (self._refresh_cursor + np.arange(m)) % self.size
-        if m:
-            self._refresh_cursor = int(rows[-1] + 1) % self.size
-        return rows
-
-    def _aged_rows(self):
-        """The distinct rows whose age (rows added since) passed 1, 2, 4, 8, ... since the last call,
-        about log2(size) rows per row added: a row's drift is then measured at no less than half its
-        age, so a new row's placeholder drift 0 lasts one pass, and a narrow window is no recency
-        filter. Every row added since the last pass counts, however many an update adds (after the
-        warm-up, the first pass measures nearly all of it, once)."""
-        added, self._added_since_pass = min(self._added_since_pass, self.size), 0
-        powers = 2 ** np.arange(int(math.log2(self.size)) + 1)
-        ages = np.unique((powers[:, None] + np.arange(added)[None, :]).ravel())  # ages in [p, p + added)
-        return (self.ptr - ages[ages <= self.size]) % self.capacity
 
     # --- the controller -------------------------------------------------------------------------
 
@@ -959,7 +930,9 @@ class ReplayBuffer:
             self.rung = self.index.quantile_rung(self.window_frac, self.size)
         else:  # zeta moves by one factor of kappa: ladder_steps rungs
             moved = (adapt_radius(self.zeta, median, self.zeta_target, self.kappa) if self.controller == "paper"
-                     else consistency_radius(self.zeta, self._window_median(), self.zeta_target, self.kappa))
+                     else consistency_radius(self.zeta, window_median(
+                         self.drift[:n], self.measured.flags[:n] if self.measured.unmeasured else None,
+                         self.zeta, self.median_rows, self.rng), self.zeta_target, self.kappa))
             self.rung += self.ladder_steps * ((moved > self.zeta) - (moved < self.zeta))
         if self.clamp_zeta:
             low, high = self.index.held(self.size, self.measured)
@@ -972,19 +945,6 @@ class ReplayBuffer:
             self._last["clamped"] = clamped != self.rung
             self.rung = clamped
         return self.zeta
-
-    def _window_median(self):
-        """The median measured drift inside the window at zeta_t, over the controller's systematic
-        subset of rows (0 for a window without a measured row: it widens)."""
-        n = self.size
-        stride = max(1, n // self.median_rows)
-        start = int(self.rng.integers(stride)) if stride > 1 else 0
-        sub = self.drift[start:n:stride]
-        inside = consistency_window(sub, self.zeta)
-        if self.measured.unmeasured:
-            inside &= self.measured.flags[start:n:stride]
-        inside = sub[inside]
-        return float(np.median(inside)) if len(inside) else 0.0
 
     # --- sampling -------------------------------------------------------------------------------
 
@@ -1007,21 +967,12 @@ class ReplayBuffer:
             if self.beta0 is not None:  # w = (N P)^-beta / max w = (p_min / p)^beta over the window
                 p_min = self.index.min_priority(rung, self.size)
                 weights = ((p_min / self.priority[idx]) ** self.beta()).astype(np.float32)
-        rec = self.record.take(idx, axis=0)
         # what the window saw: how old the batch is, and how stale the drift it was chosen by
         added_at, drift_at = self._stamps.take(idx, axis=0).sum(axis=0) / batch_size
         self._last["sample_age"] = self.n_added - float(added_at)
         self._last["sample_staleness"] = self.n_updates - float(drift_at) if self.windowed else float("nan")
-        agents = lambda name: [rec[:, sl] for sl in self._agent_slices[name]]
-        keys = POLICY_KINDS[self.kind][0]
-        psi = [{k: rec[:, self._agent_slices[k][i]] for k in keys} for i in range(self.n_agents)]
-        f, one = self._field, (lambda x: x[0]) if self.single else (lambda x: x)
-        stateful = self.state_dim is not None
-        return Batch(obs=one(agents("obs")), act=one(agents("act")),
-                     rew=rec[:, f["rew"].start] if self.single else rec[:, f["rew"]], next_obs=one(agents("next_obs")),
-                     state=rec[:, f["state"]] if stateful else None,
-                     next_state=rec[:, f["next_state"]] if stateful else None,
-                     terminated=rec[:, f["terminated"].start], psi=one(psi), idx=idx, weights=weights)
+        return _batch(self.record.take(idx, axis=0), self._field, self._agent_slices, self.kind,
+                      self.state_dim is not None, self.single, idx, weights)
 
     def beta(self):
         """The PER exponent now: beta0 annealed linearly to 1 over beta_steps samples."""
@@ -1051,48 +1002,12 @@ class ReplayBuffer:
 
     def save(self, path):
         """Write the whole state to one .npz, atomically: a crash mid-write leaves the old file."""
-        n = self.size
-        arrays = dict(record=self.record[:n], drift=self.drift[:n], added_at=self.added_at[:n],
-                      drift_at=self.drift_at[:n], measured=self.measured.flags[:n], **self.index.arrays(n))
-        if self.far is not None:
-            arrays.update(far=self.far[:n], far_count=self._far_count)
-        settings = [p for p in inspect.signature(ReplayBuffer).parameters if p != "seed"]
-        config = {k: getattr(self, "index_kind" if k == "index" else k) for k in settings}
-        if self.single:  # reloaded in the one-agent form
-            config.update(obs_dims=self.obs_dims[0], act_dims=self.act_dims[0])
-        meta = dict(config=config,
-                    scalars={k: getattr(self, k) for k in self._SCALARS},
-                    last=self._last, bit_generator=type(self.rng.bit_generator).__name__,
-                    rng=self.rng.bit_generator.state)
-        tmp = f"{path}.tmp"
-        with open(tmp, "wb") as f:
-            np.savez(f, meta=np.array(json.dumps(meta)), **arrays)
-        os.replace(tmp, path)
+        _save(self, path)
 
     @classmethod
     def load(cls, path):
         """Rebuild a buffer written by save(); sampling continues exactly where it stopped."""
-        with np.load(path, allow_pickle=False) as f:
-            meta = json.loads(str(f["meta"]))
-            missing = {p for p in inspect.signature(cls).parameters if p != "seed"} - set(meta["config"])
-            if missing:
-                raise ValueError(f"{path} was written by another version of pcper.py: its settings lack "
-                                 f"{sorted(missing)}")
-            rng = np.random.Generator(getattr(np.random, meta["bit_generator"])())
-            rng.bit_generator.state = meta["rng"]
-            buf = cls(**meta["config"], seed=rng)
-            n = meta["scalars"]["size"]
-            for name in ("record", "drift", "added_at", "drift_at"):
-                getattr(buf, name)[:n] = f[name]
-            buf.measured.flags[:n] = f["measured"]
-            buf.measured.count, buf.measured.size = int(buf.measured.flags[:n].sum()), n
-            buf.index.restore(f, n)
-            if buf.far is not None:
-                buf.far[:n], buf._far_count[:] = f["far"], f["far_count"]
-        for k, v in meta["scalars"].items():
-            setattr(buf, k, v)
-        buf._last = meta["last"]
-        return buf
+        return _load(cls, path)
 
     def nbytes(self):
         """Bytes held by the buffer's arrays (the float32 `record` is the raw payload)."""
@@ -1169,6 +1084,14 @@ def _layout(obs_dims, act_dims, state_dim, kind):
         edges = field[name].start + np.cumsum([0] + list(dims))
         agents[name] = [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
     return field, agents, start
+
+
+def _snapshot_columns(field, kind):
+    """The snapshot fields' columns in the record, side by side (one slice), and each field's
+    columns inside that slice {key: slice}."""
+    keys = POLICY_KINDS[kind][0]
+    columns = slice(field[keys[0]].start, field[keys[-1]].stop)
+    return columns, {k: slice(field[k].start - columns.start, field[k].stop - columns.start) for k in keys}
 
 
 def _array(name, x):
@@ -1314,6 +1237,21 @@ def _one_row_sizes(field, obs_dims, act_dims):
     return out
 
 
+def _pack_add(buf, t):
+    """add's transitions t (its arguments, by name) as float32 records (n, record width), checked."""
+    if buf.single:
+        t = dict(t, obs=[t["obs"]], act=[t["act"]], next_obs=[t["next_obs"]],
+                 psi=_one_agent("psi", t["psi"], True, buf.kind), rew=np.reshape(_array("rew", t["rew"]), (-1, 1)))
+    # one transition (every environment step's add): a quick pack; anything it cannot vouch for
+    # goes through _pack, which names what is wrong
+    row = _pack_one(buf._field, buf._one_row_sizes, buf.kind, t)
+    if row is None:
+        row = _pack(buf._field, buf.obs_dims, buf.act_dims, buf.state_dim, buf.kind, t)
+    if len(row) > buf.capacity:
+        raise ValueError(f"cannot add {len(row)} rows to a buffer of capacity {buf.capacity}")
+    return row
+
+
 def _pack_one(field, sizes, kind, t):
     """One transition packed into a (1, record width) float32 record, or None when it is not plainly
     one well-formed row (then _pack checks it and names the problem)."""
@@ -1340,3 +1278,112 @@ def _check_idx(idx, size):
     if idx.size and (idx.min() < 0 or idx.max() >= size):
         raise ValueError(f"idx must lie in [0, {size}) (the rows stored); got values in [{idx.min()}, {idx.max()}]")
     return idx.astype(np.int64, copy=False)
+
+
+def _batch(rec, field, agent_slices, kind, stateful, single, idx, weights):
+    """sample's Batch from the drawn records rec (B, record width): views into one gathered array."""
+    agents = lambda name: [rec[:, sl] for sl in agent_slices[name]]
+    keys = POLICY_KINDS[kind][0]
+    psi = [{k: rec[:, agent_slices[k][i]] for k in keys} for i in range(len(agent_slices["obs"]))]
+    one = (lambda x: x[0]) if single else (lambda x: x)
+    return Batch(obs=one(agents("obs")), act=one(agents("act")),
+                 rew=rec[:, field["rew"].start] if single else rec[:, field["rew"]], next_obs=one(agents("next_obs")),
+                 state=rec[:, field["state"]] if stateful else None,
+                 next_state=rec[:, field["next_state"]] if stateful else None,
+                 terminated=rec[:, field["terminated"].start], psi=one(psi), idx=idx, weights=weights)
+
+
+def _last_draws(idx, slot):
+    """For rows drawn more than once, keep the last draw: the distinct rows (m,) of idx (B,) and
+    where in idx their last draw is (m,). slot: (capacity,) int32 scratch. Each draw writes its
+    position into its row's slot; NumPy assigns repeated indices in order, so a row's slot ends up
+    holding its last draw."""
+    draw = np.arange(len(idx), dtype=np.int32)
+    slot[idx] = draw
+    last = slot[idx] == draw
+    return idx[last], draw[last]
+
+
+def _check_td(td_error, idx):
+    """update's td_error as (B,) float64 like idx, finite and non-negative."""
+    td = _array("td_error", td_error).astype(np.float64, copy=False)
+    if td.shape != idx.shape:
+        raise ValueError(f"td_error must have shape {idx.shape} like idx; got {td.shape}")
+    # one pass each way: min is NaN if any entry is, and NaN fails every comparison
+    if td.size and not (td.min() >= 0 and td.max() < np.inf):
+        raise ValueError("td_error must be finite and non-negative (pass |delta|); "
+                         "it contains NaN, inf or a negative value")
+    return td
+
+
+def _check_priority(priority, td, alpha):
+    """update's new priorities, refused before anything is written where float32 cannot hold one."""
+    if priority.max() > _HUGE:
+        raise ValueError(f"td_error up to {td.max():.3g} with alpha={alpha} gives a priority "
+                         "beyond float32's range: nothing was written")
+    return priority
+
+
+def _one_agent(name, psi, single, kind):
+    """A snapshot argument as the per-agent list the checks read: one agent's dict is wrapped."""
+    if not single:
+        return psi
+    if not isinstance(psi, dict):
+        raise ValueError(f"{name} must be a dict of (B, act_dim) arrays with keys {list(POLICY_KINDS[kind][1])} "
+                         f"(one agent); got {type(psi).__name__}")
+    return [psi]
+
+
+def _fresh_snapshot(psi_new, act_dims, n, kind):
+    """update's psi_new, checked, with every agent side by side: {key: (n, sum A_i) float64}."""
+    keys = POLICY_KINDS[kind][1]
+    return {k: np.concatenate(parts, axis=1, dtype=np.float64)
+            for k, parts in _snapshot("psi_new", psi_new, act_dims, n, keys, kind).items()}
+
+
+# ReplayBuffer's checkpoint: one .npz of the stored rows and every sum and scalar
+
+def _save(buf, path):
+    """ReplayBuffer.save: the stored rows, the index's sums, the scalars and the generator's state."""
+    n = buf.size
+    arrays = dict(record=buf.record[:n], drift=buf.drift[:n], added_at=buf.added_at[:n],
+                  drift_at=buf.drift_at[:n], measured=buf.measured.flags[:n], **buf.index.arrays(n))
+    if buf.far is not None:
+        arrays.update(far=buf.far[:n], far_count=buf._far_count)
+    settings = [p for p in inspect.signature(ReplayBuffer).parameters if p != "seed"]
+    config = {k: getattr(buf, "index_kind" if k == "index" else k) for k in settings}
+    if buf.single:  # reloaded in the one-agent form
+        config.update(obs_dims=buf.obs_dims[0], act_dims=buf.act_dims[0])
+    meta = dict(config=config,
+                scalars={k: getattr(buf, k) for k in buf._SCALARS},
+                last=buf._last, bit_generator=type(buf.rng.bit_generator).__name__,
+                rng=buf.rng.bit_generator.state)
+    tmp = f"{path}.tmp"
+    with open(tmp, "wb") as f:
+        np.savez(f, meta=np.array(json.dumps(meta)), **arrays)
+    os.replace(tmp, path)
+
+
+def _load(cls, path):
+    """ReplayBuffer.load: a buffer of the saved settings, its state put back."""
+    with np.load(path, allow_pickle=False) as f:
+        meta = json.loads(str(f["meta"]))
+        missing = {p for p in inspect.signature(cls).parameters if p != "seed"} - set(meta["config"])
+        if missing:
+            raise ValueError(f"{path} was written by another version of pcper.py: its settings lack "
+                             f"{sorted(missing)}")
+        rng = np.random.Generator(getattr(np.random, meta["bit_generator"])())
+        rng.bit_generator.state = meta["rng"]
+        buf = cls(**meta["config"], seed=rng)
+        n = meta["scalars"]["size"]
+        for name in ("record", "drift", "added_at", "drift_at"):
+            getattr(buf, name)[:n] = f[name]
+        buf.measured.flags[:n] = f["measured"]
+        buf.measured.count, buf.measured.size = int(buf.measured.flags[:n].sum()), n
+        buf.index.restore(f, n)
+        if buf.far is not None:
+            buf.far[:n], buf._far_count[:] = f["far"], f["far_count"]
+    for k, v in meta["scalars"].items():
+        setattr(buf, k, v)
+    buf._last = meta["last"]
+    return buf

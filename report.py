@@ -20,7 +20,7 @@ import sys
 import numpy as np
 from pcper import CONSISTENCY_TARGET, STRATEGIES
 from stats import (LEVEL, MIN_IQM_SEEDS, MIN_SEEDS, block_means, compare, detectable, headline, holm_levels,
-                   iqm, iqm_interval, verdict, welch, welch_power)
+                   iqm, iqm_interval, plateau_step, verdict, welch, welch_power)
 
 # Table I of the paper (MASAC base; mean ± std over seeds), at the paper's budgets
 PAPER = {
@@ -527,6 +527,16 @@ def pooled_seed_sd(table):
     return (float(np.sqrt(sum(d * v for d, v in spreads) / dof)) if dof else float("nan")), dof
 
 
+def subcommand_parser(name, description, runs=False):
+    """`run.py report NAME`'s parser: a bad argument is one line and exit status 2, no usage dump;
+    with runs, its first argument is the study's folder of runs."""
+    p = argparse.ArgumentParser(prog=f"run.py report {name}", description=description)
+    p.error = lambda message: p.exit(2, f"{p.prog}: error: {message}\n")
+    if runs:
+        p.add_argument("runs_dir", metavar="RUNS_DIR", help="the study's run folders")
+    return p
+
+
 def noise_markdown(evaluations, runs_dir, block=10):
     """A table of each evaluation's noise (from `python run.py evaluate --out`) beside the seed SD of
     the final returns of the runs in runs_dir, for the evaluation's task and aggregation."""
@@ -551,9 +561,7 @@ def noise_markdown(evaluations, runs_dir, block=10):
 
 
 def noise_main(argv):
-    p = argparse.ArgumentParser(prog="run.py report noise",
-                                description="How noisy an evaluation is, against the seed-to-seed SD of a study.")
-    p.error = lambda message: p.exit(2, f"{p.prog}: error: {message}\n")
+    p = subcommand_parser("noise", "How noisy an evaluation is, against the seed-to-seed SD of a study.")
     p.add_argument("evaluations", nargs="+", metavar="EVAL.json", help="files from python run.py evaluate --out")
     p.add_argument("--seeds-from", required=True, metavar="RUNS_DIR", help="the study whose seed SD to compare with")
     p.add_argument("--block", type=int, default=10, help="episodes in one evaluation of the study (default: 10)")
@@ -626,11 +634,8 @@ def confirm_markdown(runs, ours, primary, secondary, curve, level=LEVEL):
 
 
 def confirm_main(argv):
-    p = argparse.ArgumentParser(prog="run.py report confirm",
-                                description="A pre-registered comparison: one primary test, alone, then secondary "
-                                            "ones under Holm's correction.")
-    p.error = lambda message: p.exit(2, f"{p.prog}: error: {message}\n")
-    p.add_argument("runs_dir", metavar="RUNS_DIR", help="the study's run folders")
+    p = subcommand_parser("confirm", "A pre-registered comparison: one primary test, alone, then secondary ones "
+                                     "under Holm's correction.", runs=True)
     p.add_argument("--ours", required=True, help="the configuration tested, as the table names it")
     p.add_argument("--primary", required=True, help="the configuration of the primary hypothesis")
     p.add_argument("--secondary", action="append", default=[], help="a configuration for a secondary comparison")
@@ -649,12 +654,133 @@ def confirm_main(argv):
     return a.out
 
 
+# --- report long: where the curves flatten --------------------------------------------------------
+
+def budget_return(run, aggregation, budget, fraction=FINAL_FRACTION):
+    """The final return the run would have had with `budget` steps: the mean of its evaluations in
+    [(1 - fraction) budget, budget], as final_return takes them; nan if it has none there."""
+    steps, returns = evaluations(run, aggregation)
+    late = (steps >= (1 - fraction) * budget) & (steps <= budget)
+    return float(returns[late].mean()) if late.any() else float("nan")
+
+
+def mean_curve(runs, aggregation):
+    """The mean over runs (seeds) of their evaluations at the steps every one of them reached: (steps, values)."""
+    curves = [evaluations(r, aggregation) for r in runs]
+    k = min(len(c[0]) for c in curves)
+    return curves[0][0][:k], np.mean([c[1][:k] for c in curves], axis=0)
+
+
+def long_markdown(runs, ours, other, budgets, window, rise):
+    """Descriptive: each configuration's plateau step (plateau_step on its mean curve) and its
+    final return at each budget, and whether ours' order against other at the first budget holds
+    at the later ones. runs: load_runs' finished runs of one task."""
+    envs = {r["env"] for r in runs}
+    if len(envs) != 1:
+        raise SystemExit(f"report long: expected the runs of one task; got {sorted(envs)}")
+    env = envs.pop()
+    aggregation = AGGREGATION[env]
+    arms = {name: sorted((r for r in runs if r["replay"] == name), key=lambda r: r["seed"]) for name in (ours, other)}
+    missing = [n for n, rs in arms.items() if not rs]
+    if missing:
+        raise SystemExit(f"report long: no finished runs of {missing} (present: {sorted({r['replay'] for r in runs})})")
+    seeds = "; ".join(f"{n}, seeds {', '.join(str(r['seed']) for r in rs)}" for n, rs in arms.items())
+    lines = [f"Where the curves flatten, {env} ({aggregation} over agents), descriptive: {seeds}.", "",
+             f"Plateau step: the first step at which the mean over seeds of the {window} evaluations ending "
+             f"there is never exceeded later by more than {rise:g} (none: fewer than {window} evaluations "
+             f"follow it). Return at a budget B: each seed's mean evaluation in [{1 - FINAL_FRACTION:g} B, B], "
+             "mean ± std over seeds.", "",
+             "| configuration | plateau step | " + " | ".join(f"return at {b // 1000}k" for b in budgets) + " |",
+             "|---|---:|" + "---:|" * len(budgets)]
+    at = {}
+    for name, rs in arms.items():
+        plateau = plateau_step(*mean_curve(rs, aggregation), window, rise)
+        at[name] = [np.array([budget_return(r, aggregation, b) for r in rs]) for b in budgets]
+        cells = [f"{x.mean():.2f} ± {x.std(ddof=1):.2f}" if len(x) > 1 else f"{x.mean():.2f}" for x in at[name]]
+        lines.append(f"| {name} | {'none' if plateau is None else f'{plateau:,}'} | " + " | ".join(cells) + " |")
+    diffs = [float(a.mean() - b.mean()) for a, b in zip(at[ours], at[other])]
+    order = lambda d: f"{ours} above" if d > 0 else f"{other} above"
+    lines += ["", f"{ours} minus {other}: " + "; ".join(f"{b // 1000}k {d:+.2f} ({order(d)})"
+                                                         for b, d in zip(budgets, diffs)) + ".",
+              f"The order at {budgets[0] // 1000}k " + ("holds at every later budget." if all(
+                  (d > 0) == (diffs[0] > 0) for d in diffs) else "does not hold at every later budget."),
+              f"With {min(len(rs) for rs in arms.values())} seeds a side this describes; it tests nothing."]
+    return "\n".join(lines) + "\n"
+
+
+def plot_long(runs, names, path, window):
+    """Each configuration's mean evaluation curve (thin) and its {window}-evaluation running mean
+    (thick), with every seed's curve faint behind them."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    env = runs[0]["env"]
+    aggregation = AGGREGATION[env]
+    fig, ax = plt.subplots(figsize=(10, 4.8))
+    for name in names:
+        rs = [r for r in runs if r["replay"] == name]
+        color = colour(name, set(names))
+        for r in rs:
+            ax.plot(*evaluations(r, aggregation), color=color, alpha=0.15, linewidth=0.8)
+        steps, mean = mean_curve(rs, aggregation)
+        ax.plot(steps, mean, color=color, linewidth=0.8, alpha=0.7)
+        smooth = np.convolve(mean, np.ones(window) / window, mode="valid")
+        ax.plot(steps[window - 1:], smooth, color=color, linewidth=2.2, label=f"{shown(name)} (n={len(rs)})")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel(f"evaluation return ({aggregation} over agents)")
+    ax.set_title(f"{env}: mean over seeds (thin), running mean of {window} evaluations (thick), seeds (faint)")
+    ax.legend(fontsize=8, loc="lower right")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def long_main(argv):
+    p = subcommand_parser("long", "Where two configurations' learning curves flatten, and whether their order at "
+                                  "the first budget holds at the later ones (descriptive).", runs=True)
+    p.add_argument("--ours", required=True, help="a configuration, as the table names it")
+    p.add_argument("--other", required=True, help="the configuration it is ordered against")
+    p.add_argument("--budgets", required=True, help="comma-separated steps, ascending, e.g. 25000,50000,75000,100000")
+    p.add_argument("--window", type=int, default=10, help="evaluations in the running mean (default: 10)")
+    p.add_argument("--rise", type=float, default=0.5, help="the rise that still counts as rising (default: 0.5)")
+    p.add_argument("--out", required=True, metavar="FILE.md", help="where to write the result; the figure goes "
+                   "beside it as FILE.png")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    a = p.parse_args(argv)
+    try:
+        budgets = [int(b) for b in a.budgets.split(",")]
+    except ValueError:
+        p.error(f"--budgets must be comma-separated whole steps; got {a.budgets!r}")
+    if not budgets or min(budgets) <= 0 or budgets != sorted(set(budgets)):
+        p.error(f"--budgets must be positive and ascending; got {a.budgets!r}")
+    if a.window < 1 or not a.rise >= 0:
+        p.error(f"--window must be >= 1 and --rise >= 0; got {a.window} and {a.rise}")
+    if not os.path.isdir(a.runs_dir):
+        p.error(f"{a.runs_dir}: not a folder")
+    if not a.out.endswith(".md"):
+        p.error(f"--out must name a .md file; got {a.out}")
+    if os.path.exists(a.out) and not a.overwrite:
+        p.error(f"--out {a.out} exists already: give another, or --overwrite")
+    runs = [r for r in load_runs(a.runs_dir) if not r["damaged"] and r["reached"] >= r["steps"]]
+    if runs and max(budgets) > min(r["steps"] for r in runs):
+        p.error(f"--budgets {max(budgets)} is beyond the {min(r['steps'] for r in runs)} steps some finished run has")
+    text = long_markdown(runs, a.ours, a.other, budgets, a.window, a.rise)
+    with open(a.out, "w") as f:
+        f.write(text)
+    plot_long(runs, [a.ours, a.other], a.out[:-3] + ".png", a.window)
+    print(text, end="")
+    return a.out
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["noise"]:
         return noise_main(argv[1:])
     if argv[:1] == ["confirm"]:
         return confirm_main(argv[1:])
+    if argv[:1] == ["long"]:
+        return long_main(argv[1:])
     p = argparse.ArgumentParser(prog="run.py report", description=" ".join(__doc__.split("\n\n")[0].split()) +
                                 " An --out folder that holds a report already is kept unless --overwrite.")
     p.error = lambda message: p.exit(2, f"{p.prog}: error: {message}\n")  # one line, no usage dump

@@ -7,6 +7,7 @@
     headline                          the paper's average improvement over the strongest baseline
     welch_power, detectable           what a design can see
     block_means                       disjoint block means, for an evaluation's own noise
+    plateau_step                      where a learning curve stops rising
 """
 
 import numpy as np
@@ -148,3 +149,19 @@ def block_means(returns, block):
     """returns: (n,) episode returns -> (n // block,) means of disjoint consecutive blocks."""
     k = len(returns) // block
     return np.asarray(returns[:k * block]).reshape(k, block).mean(axis=1)
+
+
+def plateau_step(steps, values, window, rise):
+    """Where a learning curve stops rising: the first step s at which the mean of the `window`
+    evaluations ending at s is never exceeded later by more than `rise`. steps (k,) ascending,
+    values (k,) (a mean over seeds, say). None when fewer than `window` evaluations follow that
+    step: the curve may still be rising at the end of the run, and the budget cannot tell."""
+    values = np.asarray(values, float)
+    if len(values) < window:
+        return None
+    smooth = np.convolve(values, np.ones(window) / window, mode="valid")  # smooth[j] ends at j + window - 1
+    later_best = np.maximum.accumulate(smooth[::-1])[::-1]  # the highest smoothed value from j on
+    j = int(np.argmax(later_best - smooth <= rise))  # the first j that holds (the last one always does)
+    if len(smooth) - 1 - j < window:
+        return None
+    return int(steps[j + window - 1])

@@ -13,6 +13,7 @@ import torch
 
 import envs
 import run
+import training
 from masac import batch_tensors
 from matd3 import MATD3
 from pcper import ReplayBuffer
@@ -185,7 +186,7 @@ def test_a_run_recorded_before_the_learner_choice_is_still_found_by_its_grid(tmp
     run_dir = train(tmp_path, *flags)
     path = os.path.join(run_dir, "config.json")
     config = json.load(open(path))
-    for key in run.LATER_SETTINGS:
+    for key in training.LATER_SETTINGS:
         del config[key]
     json.dump(config, open(path, "w"))
     run.main([*TINY, "--runs-dir", str(tmp_path), *flags, "--seeds", "1"])

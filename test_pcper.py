@@ -987,6 +987,13 @@ def test_ladder_spans_ten_to_the_eight_either_way_or_refuses(kappa, steps):
     assert buf.drift[1] == np.float32(0.04 * 1e7) and ladder.tabulated(below + 1) and buf.index.count(below, 2) == 1
 
 
+def window_median_of(buf):
+    """window_median as update_radius calls it for the consistency controller."""
+    n = buf.size
+    return pcper.window_median(buf.drift[:n], buf.measured.flags[:n] if buf.measured.unmeasured else None,
+                               buf.zeta, buf.median_rows, buf.rng)
+
+
 def test_controller_medians_leave_placeholder_rows_out():
     # 50 rows measured at drift 1.0, then 50 new rows whose drift 0 is a placeholder
     buf = buffer_with(np.ones(50), np.ones(50), capacity=100, zeta_target=0.5, clamp_zeta=False, min_window=0)
@@ -1000,7 +1007,7 @@ def test_controller_medians_leave_placeholder_rows_out():
                     clamp_zeta=False, min_window=0)
     c.add(**transitions(50, (3,), (1,), 2, kind="deterministic", mu=0.0))
     c.rung = 1  # zeta 0.3: every row inside
-    assert c._window_median() == np.float32(0.1)  # the 50 placeholders inside the window are not counted
+    assert window_median_of(c) == np.float32(0.1)  # the 50 placeholders inside the window are not counted
 
 
 def test_consistency_controller_reads_the_window_at_zeta():
@@ -1008,7 +1015,7 @@ def test_consistency_controller_reads_the_window_at_zeta():
     buf = buffer_with(drift, np.ones(150), controller="consistency", zeta_target=0.04, clamp_zeta=False,
                       min_window=0)
     buf.rung = 0  # zeta 0.04: the window holds the 0.01 rows only, median 0.01 < 0.5 target
-    assert buf._window_median() == np.float32(0.01)
+    assert window_median_of(buf) == np.float32(0.01)
     buf.update_radius()
     assert buf.zeta == pytest.approx(0.12)  # widened; the window at 0.12 (median 0.1) would narrow it
 

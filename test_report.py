@@ -12,6 +12,7 @@ import pytest
 
 import report
 import run
+import stats
 from test_run import HERE, TINY, rows
 
 
@@ -46,6 +47,26 @@ def test_grid_runs_skips_complete_and_resumes_interrupted(tmp_path):
     mtimes = {f: os.path.getmtime(tmp_path / f / "progress.csv") for f in folders}
     run.main([*flags, "--replay", "pcper,uniform", "--seeds", "0,1"])  # everything complete: nothing runs
     assert mtimes == {f: os.path.getmtime(tmp_path / f / "progress.csv") for f in folders}
+
+
+def test_a_finished_run_kept_without_its_checkpoint_is_complete_never_started_over(tmp_path, capsys):
+    # results are committed as config.json, progress.csv and timing.csv: no checkpoint, no buffer
+    flags = [*TINY, "--runs-dir", str(tmp_path), "--steps", "60", "--replay", "uniform", "--seeds", "1"]
+    run.main(flags)
+    (folder,) = [p for p in tmp_path.iterdir() if p.name != "report"]
+    for p in folder.iterdir():
+        if p.name not in ("config.json", "progress.csv", "timing.csv"):
+            p.unlink()
+    kept = {p.name: p.read_bytes() for p in folder.iterdir()}
+    run.main(flags)  # the same grid again: complete, so skipped
+    assert "complete (60 steps)" in capsys.readouterr().err
+    for argv in ([*flags[:-6], "--steps", "100", "--replay", "uniform", "--seeds", "1"],  # a longer grid
+                 ["--resume", str(folder), "--steps", "100"], ["--resume", str(folder)]):
+        with pytest.raises(SystemExit) as e:
+            run.main(argv)
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and "has no checkpoint.pt to continue from" in err and len(err.strip().splitlines()) == 1
+    assert {p.name: p.read_bytes() for p in folder.iterdir()} == kept
 
 
 def test_grid_resumes_runs_whose_folder_was_moved(tmp_path):
@@ -304,3 +325,39 @@ def test_confirm_tests_the_primary_alone_and_holm_among_the_secondary(tmp_path):
     assert text.count("Holm") >= 3
     alone = report.confirm_markdown(report.load_runs(tmp_path), "pcper", "per", [], curve=False)
     assert "**H1**" in alone and "Secondary" not in alone
+
+
+def test_long_finds_each_plateau_and_the_order_at_each_budget(tmp_path, capsys):
+    # evaluations every 100 steps to 4000: pcper ramps to -10 by its 15th evaluation and stays; per is
+    # flat at -12 from the start and overtakes nobody; at 1000 steps pcper is still below per
+    ramp = [-10 - 0.5 * max(0, 15 - k) for k in range(40)]
+    for seed in range(3):
+        fake_run(tmp_path, "spread", "pcper", seed, [v + 0.1 * seed for v in ramp])
+        fake_run(tmp_path, "spread", "per", seed, [-12 + 0.1 * seed] * 40)
+    out = tmp_path / "long.md"
+    run.main(["report", "long", str(tmp_path), "--ours", "pcper", "--other", "per", "--budgets", "1000,2000,4000",
+              "--out", str(out)])
+    text = out.read_text()
+    mean = np.array(ramp) + 0.1
+    at = stats.plateau_step(np.arange(1, 41) * 100, mean, 10, 0.5)
+    assert at is not None and f"| pcper | {at:,} |" in text and "| per | 1,000 |" in text  # per: the first full window
+    # at 1000 steps the evaluations at 900 and 1000 (-13.5 and -13, plus 0.1 on average) against -11.9;
+    # from 1800 on, -9.9 against -11.9
+    assert "1k -1.25 (per above); 2k +2.00 (pcper above); 4k +2.00 (pcper above)" in text
+    assert "does not hold at every later budget" in text and (tmp_path / "long.png").exists()
+    assert "descriptive" in text and "tests nothing" in text
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--budgets", "2000,1000"], "--budgets must be positive and ascending"),
+    (["--budgets", "1k"], "--budgets must be comma-separated whole steps"),
+    (["--budgets", "9000"], "is beyond the 4000 steps"),
+    (["--budgets", "1000", "--window", "0"], "--window must be >= 1"),
+])
+def test_long_refuses_bad_input_in_one_line(tmp_path, capsys, flags, message):
+    fake_run(tmp_path, "spread", "per", 0, [-12] * 40)
+    with pytest.raises(SystemExit) as e:
+        run.main(["report", "long", str(tmp_path), "--ours", "per", "--other", "per", "--out",
+                  str(tmp_path / "x.md"), *flags])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and message in err and len(err.strip().splitlines()) == 1 and not (tmp_path / "x.md").exists()

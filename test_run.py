@@ -12,8 +12,10 @@ import numpy as np
 import pytest
 
 import envs
+import grid
 import pcper
 import run
+import training
 
 TINY = ("--learning-starts 40 --hidden 16 --batch-size 16 --buffer-size 2000 --eval-every 100 "
         "--eval-episodes 1 --log-every 50 --checkpoint-every 100 --threads 1 --no-progress").split()
@@ -143,12 +145,12 @@ def test_ctrl_c_leaves_loadable_checkpoint_and_readable_csv(tmp_path):
 
 
 def make_run(tmp_path, *flags, trained=True):
-    """A run.Run built as run.py builds one, trained for its --steps (or not yet)."""
+    """A training.Run built as run.py builds one, trained for its --steps (or not yet)."""
     parser = run.build_parser()
     args = parser.parse_args([*TINY, "--runs-dir", str(tmp_path), *flags])
     args.replay = args.replay[0]
     run.check_args(parser, args)
-    r = run.Run(args, str(tmp_path))
+    r = training.Run(args, str(tmp_path))
     if trained:
         r.train()
     return r
@@ -190,7 +192,7 @@ def test_window_fidelity_is_the_violation_rate_and_the_median_lag(seed):
     fresh = np.where(rng.random(b) < 0.3, 0.0, rng.random(b)).astype(np.float32)
     cached = rng.random(b).astype(np.float32)
     zeta = float(rng.random())
-    violation, lag = run.window_fidelity(cached, fresh, zeta)
+    violation, lag = training.window_fidelity(cached, fresh, zeta)
     assert violation == sum(f > zeta for f in fresh) / b
     ratios = sorted(float(c / f) for c, f in zip(cached, fresh) if f > 0)
     if ratios:  # the median of an even count is the mean of the middle two
@@ -201,17 +203,17 @@ def test_window_fidelity_is_the_violation_rate_and_the_median_lag(seed):
 
 def test_a_row_on_the_radius_is_no_violation():
     fresh = np.array([0.5, 0.5, 0.7], np.float32)
-    assert run.window_fidelity(fresh, fresh, float(np.float32(0.5)))[0] == pytest.approx(1 / 3)
+    assert training.window_fidelity(fresh, fresh, float(np.float32(0.5)))[0] == pytest.approx(1 / 3)
 
 
 def test_violation_is_judged_against_the_widened_radius(tmp_path, monkeypatch):
     seen = []
-    fidelity = run.window_fidelity
+    fidelity = training.window_fidelity
 
     def spy(cached, fresh, zeta_eff):
         seen.append((zeta_eff, r.buffer.zeta_eff, r.buffer.zeta))
         return fidelity(cached, fresh, zeta_eff)
-    monkeypatch.setattr(run, "window_fidelity", spy)
+    monkeypatch.setattr(training, "window_fidelity", spy)
     r = make_run(tmp_path, "--steps", "80", "--zeta-target", "1e-6", "--no-clamp", trained=False)
     r.train()
     assert seen and all(arg == eff for arg, eff, _ in seen)
@@ -222,8 +224,8 @@ def test_violation_is_judged_against_the_widened_radius(tmp_path, monkeypatch):
                                                ("refer", False), ("pc", True), ("pcper", True)])
 def test_drift_is_refreshed_only_where_the_window_reads_it(tmp_path, monkeypatch, replay, refreshes):
     calls = []
-    original = run.ReplayBuffer.refresh_drift
-    monkeypatch.setattr(run.ReplayBuffer, "refresh_drift", lambda self, *a, **k: calls.append(1) or original(self, *a, **k))
+    original = training.ReplayBuffer.refresh_drift
+    monkeypatch.setattr(training.ReplayBuffer, "refresh_drift", lambda self, *a, **k: calls.append(1) or original(self, *a, **k))
     train(tmp_path, "--steps", "60", "--replay", replay)
     assert len(calls) == (60 - 40 if refreshes else 0)  # one per update after --learning-starts 40
 
@@ -308,22 +310,22 @@ def test_folder_without_checkpoint_starts_over_there(tmp_path, uninterrupted, ca
 
 
 def torch_step(run_dir):
-    return run.checkpoint_step(str(run_dir))
+    return grid.checkpoint_step(str(run_dir))
 
 
 def test_a_line_cut_short_by_a_kill_is_dropped_on_resume(tmp_path):
     path = tmp_path / "progress.csv"
     path.write_bytes(b"step,x\r\n50,1\r\n100,2\r\n1")  # "1" is the start of "150,3": it must not read as step 1
-    run.truncate_csv(str(path), 100)
+    training.truncate_csv(str(path), 100)
     assert path.read_bytes() == b"step,x\r\n50,1\r\n100,2\r\n"
 
 
 def test_checkpoint_after_minutes_of_wall_time(tmp_path, monkeypatch):
     clock = iter(range(0, 10 ** 6, 61))  # every call to the clock: a minute and a second later
-    monkeypatch.setattr(run.time, "monotonic", lambda: next(clock))
+    monkeypatch.setattr(training.time, "monotonic", lambda: next(clock))
     saves = []
-    save = run.Run.save
-    monkeypatch.setattr(run.Run, "save", lambda self: saves.append(self.step) or save(self))
+    save = training.Run.save
+    monkeypatch.setattr(training.Run, "save", lambda self: saves.append(self.step) or save(self))
     make_run(tmp_path, "--steps", "90", "--checkpoint-every", "100000", "--checkpoint-minutes", "2")
     assert saves == list(range(2, 91, 2))  # a save each 2 minutes (two steps), the last at the end
 
@@ -419,16 +421,16 @@ def test_grid_names_each_finished_run_and_its_report(tmp_path, capsys):
 def test_sigterm_to_a_grid_stops_every_worker_with_a_checkpoint(tmp_path):
     cmd = [sys.executable, os.path.join(HERE, "run.py"), *TINY, "--runs-dir", str(tmp_path), "--steps", "100000",
            "--replay", "uniform,per,pc", "--workers", "2"]
-    grid = subprocess.Popen(cmd, cwd=HERE, stderr=subprocess.PIPE, text=True)
+    parent = subprocess.Popen(cmd, cwd=HERE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     while time.time() < deadline and len(list(tmp_path.glob("*/progress.csv"))) < 2:
         time.sleep(0.1)
-    grid.send_signal(signal.SIGTERM)
-    _, err = grid.communicate(timeout=120)
-    assert grid.returncode == 1 and "grid: stopped" in err and "Traceback" not in err, err
+    parent.send_signal(signal.SIGTERM)
+    _, err = parent.communicate(timeout=120)
+    assert parent.returncode == 1 and "grid: stopped" in err and "Traceback" not in err, err
     folders = list(tmp_path.glob("spread__*"))
     assert len(folders) == 2  # the third run never started
-    assert all(0 < run.checkpoint_step(str(f)) < 100000 for f in folders)
+    assert all(0 < grid.checkpoint_step(str(f)) < 100000 for f in folders)
 
 
 # --- python run.py evaluate ---------------------------------------------------------------------
@@ -518,8 +520,8 @@ def test_a_grid_gives_each_flag_to_the_runs_that_read_it(tmp_path):
     assert (configs["pcper"]["controller"], configs["pcper"]["window_frac"], configs["pcper"]["clamp_zeta"]) == \
         ("quantile", 0.3, False)
     assert (configs["uniform"]["controller"], configs["uniform"]["clamp_zeta"]) == ("paper", True)
-    assert run.same_experiment({**configs["uniform"], "refresh_rows": 256}, configs["uniform"])  # not read
-    assert not run.same_experiment({**configs["pcper"], "refresh_rows": 256}, configs["pcper"])
+    assert grid.same_experiment({**configs["uniform"], "refresh_rows": 256}, configs["uniform"])  # not read
+    assert not grid.same_experiment({**configs["pcper"], "refresh_rows": 256}, configs["pcper"])
 
 
 def test_ray_never_takes_a_flag_for_its_address():
@@ -560,7 +562,7 @@ def test_every_committed_config_can_be_matched_by_a_grid():
     assert paths
     for path in paths:
         config = run.read_config(path)
-        assert run.same_experiment(config, config), path
+        assert grid.same_experiment(config, config), path
 
 
 # --- threads ------------------------------------------------------------------------------------
@@ -583,3 +585,22 @@ def test_workers_times_threads_above_the_cores_is_refused(tmp_path, capsys):
 def test_two_threads_give_the_same_progress_csv_for_the_same_seed(tmp_path):
     a, b = (run.main([*TINY, "--runs-dir", str(tmp_path / k), "--steps", "120", "--threads", "2"]) for k in "ab")
     assert open(os.path.join(a, "progress.csv")).read() == open(os.path.join(b, "progress.csv")).read()
+
+
+def test_the_modules_import_one_way():
+    # every project module's imports of other project modules, read from the source: no cycle
+    import ast
+    names = {f[:-3] for f in os.listdir(HERE) if f.endswith(".py") and not f.startswith("test_")}
+    graph = {}
+    for name in names:
+        tree = ast.parse(open(os.path.join(HERE, f"{name}.py")).read())
+        found = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        found |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+        graph[name] = found & names
+    assert graph["run"] >= {"grid", "training", "report"} and "run" not in graph["grid"] | graph["training"]
+
+    def cycle(node, path):
+        if node in path:
+            return path[path.index(node):] + [node]
+        return next((c for nxt in sorted(graph[node]) if (c := cycle(nxt, path + [node]))), None)
+    assert [cycle(n, []) for n in sorted(names)] == [None] * len(names)

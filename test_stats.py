@@ -91,3 +91,20 @@ def test_welch_power_matches_simulated_rejections():
         rejected = (sp.ttest_ind(a, b, axis=1, equal_var=False).pvalue < 0.05).mean()
         assert stats.welch_power(diff, 1.2, 10, 10) == pytest.approx(rejected, abs=0.03)
     assert stats.detectable(1.2, 10, 10) == pytest.approx(1.59, abs=0.01)
+
+
+def test_plateau_step_on_curves_whose_flat_point_is_known():
+    steps = np.arange(1, 101) * 1000
+    ramp = np.minimum(np.arange(100), 40) * 0.25  # rises by 0.25 an evaluation to step 41k, then flat
+    # the 10-evaluation mean ending at s is within 0.5 of the flat 10.0 once it reaches 9.5: the mean of
+    # evaluations 35..44 (0-based) is 0.25 (35 + ... + 39 + 5 x 40) / 10 = 9.625, of 34..43 9.475: s = 45k
+    at = stats.plateau_step(steps, ramp, 10, 0.5)
+    smooth = np.convolve(ramp, np.ones(10) / 10, mode="valid")
+    assert at == steps[9 + int(np.argmax(smooth >= 10.0 - 0.5))] == 45_000
+    assert stats.plateau_step(steps, ramp + 123.4, 10, 0.5) == at  # a shift changes nothing
+    assert stats.plateau_step(steps, np.full(100, -3.0), 10, 0.5) == 10_000  # flat from the first full window
+    assert stats.plateau_step(steps, np.arange(100) * 0.1, 10, 0.5) is None  # still rising at the end
+    # a dip and a recovery (the narrow windows near 10k): flat only after the recovery
+    dip = np.concatenate([np.linspace(0, -5, 20), np.linspace(-5, 2, 20), np.full(60, 2.0)])
+    assert stats.plateau_step(steps, dip, 10, 0.5) > 40_000
+    assert stats.plateau_step(steps[:5], ramp[:5], 10, 0.5) is None  # fewer evaluations than the window

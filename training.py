@@ -1,0 +1,441 @@
+"""One training run: the task, the learner, the replay buffer and Algorithm 1's loop around them,
+with the checkpoints that let it stop and go on exactly.
+
+A run lives in its folder: config.json (every setting), progress.csv (one row per --log-every
+steps; identical for the same seed on the same machine), timing.csv (wall-clock throughput, kept
+apart so progress.csv stays reproducible), checkpoint.pt and buffer-<step>.npz. run.py makes the
+folder from the command line and drives one run; grid.py drives many.
+"""
+
+import contextlib
+import csv
+import json
+import math
+import os
+import time
+import types
+import warnings
+
+import numpy as np
+import torch
+
+from envs import make_env
+from masac import MASAC
+from matd3 import MATD3
+from pcper import STRATEGIES, ReplayBuffer
+
+# the learners, and the drift kind of the snapshot each stores: KL for MASAC's Gaussians, L2 for MATD3
+ALGOS = {"masac": "gaussian", "matd3": "deterministic"}
+# settings added after runs were recorded, with the value every earlier run had
+LATER_SETTINGS = dict(algo="masac", drift="gaussian", explore_std=0.1, target_std=0.2, target_clip=0.5,
+                      policy_delay=2)
+
+
+# --- the task, the learner, and the loop ----------------------------------------------------------
+
+def task_env(args):
+    """The run's task; one that refuses its --env-option values raises ValueError naming them."""
+    try:
+        return make_env(args.env, **dict(args.env_option))
+    except Exception as e:  # each task library fails in its own way (ValueError, TypeError, assertions)
+        options = " ".join(f"--env-option {k}={v}" for k, v in args.env_option)
+        raise ValueError(f"--env {args.env} {options}: the task cannot be made with these options "
+                         f"({first_line(e)})") from None
+
+
+def episode_seed(seed, episode):
+    """Every episode starts from its own seed, so a resumed run can rebuild the env exactly."""
+    return (seed * 1_000_003 + episode) % 2**31
+
+
+def episode_returns(policy, env, seed, episodes):
+    """Per-agent returns (episodes, N) of policy(obs) -> actions on the evaluation episodes: the same
+    episodes, by their seeds, at every evaluation."""
+    totals = []
+    for k in range(episodes):
+        obs, _ = env.reset(seed=episode_seed(seed + 7919, k))
+        ret, done = np.zeros(env.n_agents), False
+        while not done:
+            obs, _, rew, terminated, truncated = env.step(policy(obs))
+            ret += rew
+            done = terminated or truncated
+        totals.append(ret)
+    return np.array(totals)
+
+
+def evaluate(learner, env, seed, episodes):
+    """The deterministic policy's mean return over the evaluation episodes, as (mean over agents,
+    sum over agents)."""
+    totals = episode_returns(lambda obs: learner.act(obs, deterministic=True)[0], env, seed, episodes).mean(axis=0)
+    return float(totals.mean()), float(totals.sum())
+
+
+def learner(args, e):
+    """The run's learner on env e's sizes: MASAC with the replay strategy's loss side, or MATD3."""
+    if args.algo == "matd3":
+        return MATD3(e.obs_dims, e.act_dims, e.state_dim, hidden=args.hidden, lr=args.lr, gamma=args.gamma,
+                     tau=args.tau, explore_std=args.explore_std, target_std=args.target_std,
+                     target_clip=args.target_clip, policy_delay=args.policy_delay, device=args.device)
+    return MASAC(e.obs_dims, e.act_dims, e.state_dim, hidden=args.hidden, lr=args.lr, gamma=args.gamma,
+                 tau=args.tau, alpha0=args.alpha0, autotune=args.autotune, device=args.device,
+                 correction=args.replay if args.replay in ("is", "refer") else "none",
+                 is_clip=args.is_clip, is_normalize=args.is_normalize, refer_c=args.refer_c,
+                 refer_a=args.refer_a, refer_d=args.refer_d, refer_eta=args.refer_eta,
+                 refer_beta0=args.refer_beta0)
+
+
+class Run:
+    """One training run: the env, learner, buffer and the loop's bookkeeping, all checkpointable."""
+
+    def __init__(self, args, run_dir):
+        self.args, self.dir = args, run_dir
+        torch.manual_seed(args.seed)
+        torch.set_num_threads(args.threads)
+        self.env, self.eval_env = task_env(args), task_env(args)
+        e = self.env
+        self.learner = learner(args, e)
+        self.buffer = ReplayBuffer(e.obs_dims, e.act_dims, e.state_dim, args.buffer_size, kind=ALGOS[args.algo],
+                                   strategy=args.replay, zeta_target=args.zeta_target, kappa=args.kappa,
+                                   alpha=args.per_alpha, eps=args.per_eps, beta0=args.per_beta0,
+                                   beta_steps=max(1, args.steps - args.learning_starts), min_window=args.min_window,
+                                   clamp_zeta=args.clamp_zeta, refresh_rows=args.refresh_rows,
+                                   refresh_every=args.refresh_every,
+                                   median_rows=args.median_rows, index=args.index, controller=args.controller,
+                                   window_frac=args.window_frac, age_refresh=args.age_refresh,
+                                   ladder_steps=args.ladder_steps, seed=args.seed)
+        self.step, self.episode, self.episode_actions = 0, 0, []
+        self.episode_return = np.zeros(e.n_agents)
+        self.finished = []  # per-agent returns of episodes finished since the last row
+        self.last_eval = (None, None, None)
+        self.losses, self.dropped, self.diagnostics, self.fidelity = [], [], [], []
+        self.stop_requested = None  # the name of the signal that asked the loop to stop
+        self.saved_step = None
+
+    # --- checkpoints ----------------------------------------------------------------------------
+
+    def save(self):
+        """buffer-<step>.npz, then checkpoint.pt naming it, each written atomically; older buffer
+        files go only after checkpoint.pt is in place, so a crash at any point leaves a loadable pair."""
+        buffer_file = f"buffer-{self.step}.npz"
+        self.buffer.save(os.path.join(self.dir, buffer_file))
+        state = dict(step=self.step, episode=self.episode, episode_actions=self.episode_actions, buffer_file=buffer_file,
+                     episode_return=self.episode_return, finished=self.finished, last_eval=self.last_eval,
+                     losses=self.losses, dropped=self.dropped, diagnostics=self.diagnostics, fidelity=self.fidelity,
+                     learner=self.learner.checkpoint(), torch_rng=torch.get_rng_state(),
+                     cuda_rng=torch.cuda.get_rng_state_all() if self.on_cuda() else None,
+                     buffer_added=self.buffer.n_added)
+        tmp = os.path.join(self.dir, "checkpoint.pt.tmp")
+        torch.save(state, tmp)
+        os.replace(tmp, os.path.join(self.dir, "checkpoint.pt"))
+        for name in os.listdir(self.dir):
+            if name.startswith("buffer-") and name != buffer_file:
+                os.remove(os.path.join(self.dir, name))
+        self.saved_step, self.saved_at = self.step, time.monotonic()
+
+    def on_cuda(self):
+        return torch.device(self.args.device).type == "cuda"
+
+    def load(self):
+        """Continue from checkpoint.pt and the buffer file it names. A damaged or missing file
+        raises CheckpointError, saying which."""
+        where = os.path.join(self.dir, "checkpoint.pt")
+        try:
+            state = torch.load(where, weights_only=False)
+        except Exception as e:  # a truncated or foreign file fails in torch, zipfile or pickle
+            raise CheckpointError(f"{where} cannot be read ({first_line(e)})") from None
+        where = os.path.join(self.dir, state["buffer_file"])
+        if not os.path.isfile(where):
+            raise CheckpointError(f"{where}, which checkpoint.pt names, is missing")
+        try:
+            self.buffer = ReplayBuffer.load(where)
+        except Exception as e:  # truncated: BadZipFile, EOFError, KeyError, ValueError
+            raise CheckpointError(f"{where} cannot be read ({first_line(e)})") from None
+        if self.buffer.n_added != state["buffer_added"]:
+            raise CheckpointError(f"{where} and checkpoint.pt are from different steps")
+        self.learner.load_checkpoint(state["learner"])
+        torch.set_rng_state(state["torch_rng"])
+        if state.get("cuda_rng") is not None and self.on_cuda():
+            torch.cuda.set_rng_state_all(state["cuda_rng"])
+        keys = ("step", "episode", "episode_actions", "episode_return", "finished", "last_eval", "losses",
+                "dropped", "diagnostics", "fidelity")
+        if set(keys) - set(state):
+            raise CheckpointError(f"{self.dir}/checkpoint.pt was written by another version of run.py "
+                                  f"(it lacks {sorted(set(keys) - set(state))})")
+        for key in keys:
+            setattr(self, key, state[key])
+        self.saved_step = self.step
+
+    def start_episode(self):
+        """Reset to this episode's seed and replay the actions it has taken so far (after a resume)."""
+        self.obs, self.state = self.env.reset(seed=episode_seed(self.args.seed, self.episode))
+        for actions in self.episode_actions:
+            self.obs, self.state, *_ = self.env.step(actions)
+
+    # --- the loop -------------------------------------------------------------------------------
+
+    def train(self, progress=None):
+        """Run until --steps, --stop-at or a stop request; always ends with a checkpoint."""
+        args, buf, learner = self.args, self.buffer, self.learner
+        stop = min(args.steps, args.stop_at or args.steps)
+        self.start_episode()
+        clock, clock_step = time.perf_counter(), self.step
+        self.saved_at = time.monotonic()
+        while self.step < stop and not self.stop_requested:
+            # --- act, and store what the policy did with the snapshot psi of the policy that did it;
+            # before learning starts that is the initial actors (the README's "Departures")
+            with one_thread():  # batch 1: more threads only add their start-up
+                actions, psi = learner.act(self.obs)
+            next_obs, next_state, rew, terminated, truncated = self.env.step(actions)
+            # next_obs is the real final observation when the episode ends, truncated or not
+            buf.add(self.obs, actions, rew, next_obs, self.state, next_state, terminated, psi)
+            self.episode_actions.append(actions)
+            self.episode_return += rew
+            self.obs, self.state = next_obs, next_state
+            self.step += 1
+            # --- episode end: the next episode starts from its own seed
+            if terminated or truncated:
+                self.finished.append(self.episode_return)
+                self.episode, self.episode_actions, self.episode_return = self.episode + 1, [], np.zeros(len(rew))
+                self.start_episode()
+
+            # --- learn: one update per environment step, Algorithm 1's replay around it
+            if self.step > args.learning_starts:
+                self.learn()
+            # --- evaluate the deterministic policy, log, checkpoint
+            # a row follows every evaluation too, so that none is overwritten before it is logged
+            evaluated = self.step % args.eval_every == 0 or self.step == args.steps
+            if evaluated:
+                with one_thread():
+                    self.last_eval = (self.step, *evaluate(learner, self.eval_env, args.seed, args.eval_episodes))
+            if evaluated or self.step % args.log_every == 0:
+                elapsed = time.perf_counter() - clock
+                self.log_row(elapsed, self.step - clock_step)
+                clock, clock_step = time.perf_counter(), self.step
+                if progress is not None:
+                    progress.set_postfix_str(self.postfix(), refresh=False)
+            # wall time decides too, so that a kill -9 loses at most --checkpoint-minutes of work
+            if (self.step % args.checkpoint_every == 0
+                    or time.monotonic() - self.saved_at >= 60 * args.checkpoint_minutes):
+                self.save()
+            if progress is not None:
+                progress.update(1)
+        if self.saved_step != self.step:
+            self.save()
+
+    def learn(self):
+        """One MASAC update and the buffer's side of it (Algorithm 1, one pass of the loop)."""
+        buf, learner = self.buffer, self.learner
+        buf.update_radius()
+        batch = buf.sample(self.args.batch_size)
+        cached = buf.drift[batch.idx] if buf.windowed else None  # the drift the window chose these rows by
+        mask = None
+        if self.args.strict_window:
+            _, psi_now = learner.act(batch.obs, deterministic=True)  # every agent in one stacked pass
+            mask = buf.consistent(batch.idx, psi_now)
+            self.dropped.append(1.0 - float(mask.mean()))
+        refer = self.args.replay == "refer"
+        out = learner.update(batch, weights=batch.weights, mask=mask, far_fraction=buf.far_fraction() if refer else None)
+        fresh = buf.update(batch.idx, td_error=out["td_error"], psi_new=None if mask is not None else out["psi_new"])
+        if mask is not None:  # consistent() has just refreshed the batch's drift
+            fresh = buf.drift[batch.idx]
+        fidelity = window_fidelity(cached, fresh, buf.zeta_eff) if buf.windowed else (float("nan"),) * 2
+        self.fidelity.append([*fidelity, *(float(p["log_std"].mean()) for p in out["psi_new"] if "log_std" in p)])
+        if refer:
+            buf.set_far(batch.idx, out["far"])
+        if buf.windowed:  # only pc and pcper read the cached drift of rows they did not just replay
+            buf.refresh_drift(learner.snapshots, joint=True)  # every agent in one stacked pass
+        # per-agent lists, averaged when a row is logged; matd3: no actor loss on a critic-only step,
+        # and no entropy coefficient
+        self.losses.append((out["critic_loss"], out["actor_loss"], out.get("alpha")))
+        if self.args.replay == "is":
+            self.diagnostics.append([np.mean(out[k]) for k in ("is_weight_mean", "is_weight_max", "is_ess")])
+
+    def log_row(self, elapsed, steps):
+        s = self.buffer.stats()
+        finished = np.mean(self.finished, axis=0) if self.finished else None
+        losses = self.losses
+        actor_losses = [a for _, a, _ in losses if a is not None]
+        alphas = [a for *_, a in losses if a is not None]
+        alphas = np.mean(alphas, axis=0) if alphas else [float("nan")] * self.env.n_agents
+        row = dict(step=self.step, episodes=self.episode,
+                   episode_return_mean=float(finished.mean()) if finished is not None else None,
+                   episode_return_sum=float(finished.sum()) if finished is not None else None,
+                   eval_step=self.last_eval[0], eval_return_mean=self.last_eval[1], eval_return_sum=self.last_eval[2],
+                   critic_loss=float(np.mean([c for c, _, _ in losses])) if losses else None,
+                   actor_loss=float(np.mean(actor_losses)) if actor_losses else None,
+                   zeta=s["zeta"], zeta_eff=s["zeta_eff"], window_frac=s["window_frac"],
+                   median_drift=s["median_drift"], replay_age=s["sample_age"],
+                   drift_staleness=s["sample_drift_staleness"],
+                   strict_dropped=float(np.mean(self.dropped)) if self.dropped else None)
+        if self.args.algo == "masac":
+            row.update({f"alpha_{i}": float(a) for i, a in enumerate(alphas)})
+        with np.errstate(all="ignore"), warnings.catch_warnings():  # a column of nan (no drift yet) stays nan
+            warnings.simplefilter("ignore", RuntimeWarning)
+            spreads = self.env.n_agents if self.args.algo == "masac" else 0  # log_std_i: MASAC's Gaussians only
+            fidelity = np.nanmean(self.fidelity, axis=0) if self.fidelity else [None] * (2 + spreads)
+        row.update({f"log_std_{i}": v for i, v in enumerate(fidelity[2:])})
+        if self.buffer.windowed:  # how faithful the window is: see the README's progress.csv columns
+            n = self.buffer.size
+            p10, p50, p90 = (float(p) for p in np.percentile(self.buffer.drift[:n], [10, 50, 90]))
+            row.update(window_rows=s["window_size"], window_violation=fidelity[0], drift_lag=fidelity[1],
+                       drift_p10=p10, drift_p50=p50, drift_p90=p90)
+        if self.args.replay == "is":  # the weights over the rows since the last row, mean over agents
+            d = np.mean(self.diagnostics, axis=0) if self.diagnostics else [None] * 3
+            row.update(is_weight_mean=d[0], is_weight_max=d[1], is_ess=d[2])
+        if self.args.replay == "refer":
+            row.update(refer_c_max=self.learner.c_max())
+            row.update({f"refer_beta_{i}": b for i, b in enumerate(self.learner.refer_beta.tolist())})
+            row.update({f"refer_far_{i}": float(f) for i, f in enumerate(self.buffer.far_fraction())})
+        path = os.path.join(self.dir, "progress.csv")
+        new = not os.path.exists(path)
+        with open(path, "a", newline="") as f:
+            writer = csv.writer(f)
+            if new:
+                writer.writerow(list(row))
+            writer.writerow([fmt(v) for v in row.values()])
+        timing = os.path.join(self.dir, "timing.csv")
+        new = not os.path.exists(timing)
+        with open(timing, "a", newline="") as f:
+            if new:
+                f.write("step,seconds,steps_per_s\n")
+            f.write(f"{self.step},{elapsed:.3f},{steps / max(elapsed, 1e-9):.2f}\n")
+        self.finished, self.losses, self.dropped, self.diagnostics, self.fidelity = [], [], [], [], []
+
+    def postfix(self):
+        s = self.buffer.stats()
+        ev = self.last_eval[1]
+        text = f"eval {ev:.2f}" if ev is not None else "eval -"
+        if self.buffer.windowed:
+            text += f" zeta {s['zeta']:.3g} window {s['window_frac']:.2f}"
+        return text
+
+
+@contextlib.contextmanager
+def one_thread():
+    """torch on one thread inside the block, as many as before after it."""
+    threads = torch.get_num_threads()
+    if threads > 1:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        if threads > 1:
+            torch.set_num_threads(threads)
+
+
+def window_fidelity(cached, fresh, zeta_eff):
+    """Definition 1 on a replayed batch: the fraction of rows whose drift against the policy now,
+    fresh (B,), is above the radius zeta_eff they were sampled under, and the median of
+    cached / fresh drift over the rows with fresh drift > 0 (nan without any)."""
+    violation = np.count_nonzero(fresh > zeta_eff) / len(fresh)
+    moved = fresh > 0
+    ratio = np.sort(cached[moved] / fresh[moved])  # one sort: np.median costs several times more on a batch
+    k = len(ratio)
+    lag = (float(ratio[(k - 1) // 2]) + float(ratio[k // 2])) / 2 if k else float("nan")
+    return violation, lag
+
+
+
+# --- the run folder: settings, CSV rows, errors --------------------------------------------
+
+# settings (config.json's keys) that only some runs read: (who reads them, whether a run with these
+# settings does)
+READS = {
+    **{k: ("pc and pcper", lambda a: STRATEGIES[a.replay]["windowed"])
+       for k in ("controller", "zeta_target", "kappa", "ladder_steps", "min_window", "clamp_zeta",
+                 "refresh_rows", "refresh_every", "age_refresh", "strict_window")},
+    "window_frac": ("--controller quantile with pc or pcper",
+                    lambda a: STRATEGIES[a.replay]["windowed"] and a.controller == "quantile"),
+    **{k: ("per and pcper", lambda a: STRATEGIES[a.replay]["prioritized"]) for k in ("per_alpha", "per_eps", "per_beta0")},
+    **{k: ("--replay is", lambda a: a.replay == "is") for k in ("is_clip", "is_normalize")},
+    **{k: ("--replay refer", lambda a: a.replay == "refer")
+       for k in ("refer_c", "refer_a", "refer_d", "refer_eta", "refer_beta0")},
+    **{k: ("--algo matd3", lambda a: a.algo == "matd3")
+       for k in ("explore_std", "target_std", "target_clip", "policy_delay")},
+    **{k: ("--algo masac", lambda a: a.algo == "masac") for k in ("alpha0", "autotune")},
+}
+
+
+def unread(settings):
+    """The settings of READS that a run with these settings (a Namespace, or config.json's dict) ignores."""
+    # a config.json from before the controllers were added ran Algorithm 1's
+    settings = types.SimpleNamespace(**{"controller": "paper", **settings}) if isinstance(settings, dict) else settings
+    return {key for key, (_, reads) in READS.items() if not reads(settings)}
+
+
+def fmt(x):
+    """A CSV cell: empty for missing values, 6 significant digits for floats."""
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return ""
+    return f"{x:.6g}" if isinstance(x, float) else str(x)
+
+
+def read_config(path):
+    """A run's config.json: every setting of the run."""
+    with open(path) as f:
+        config = json.load(f)
+    if not isinstance(config, dict):
+        raise ValueError(f"expected a JSON object of settings; got {type(config).__name__}")
+    return {**LATER_SETTINGS, **config}
+
+
+def write_json(path, data):
+    """Write data to path atomically: a crash leaves the old file or the new one, never half of one."""
+    with open(f"{path}.tmp", "w") as f:
+        json.dump(data, f, indent=1)
+    os.replace(f"{path}.tmp", path)
+
+
+def single_run_config(args):
+    """What config.json records: every setting of one run (not how it was launched)."""
+    launch = ("resume", "stop_at", "checkpoint_minutes", "progress", "seeds", "workers", "ray")
+    config = {k: v for k, v in vars(args).items() if k not in launch}
+    config["env_option"] = [list(o) for o in config["env_option"]]
+    config["drift"] = ALGOS[args.algo]  # the buffer's drift kind: KL (gaussian) or L2 (deterministic)
+    return config
+
+
+def truncate_csv(path, step):
+    """Drop the rows after `step` (written after the checkpoint a resume starts from), and a last
+    line that a kill cut short: it has no newline, and its step may read as an earlier one."""
+    if not os.path.exists(path):
+        return
+    with open(path, newline="") as f:
+        lines = f.read().splitlines(keepends=True)
+    complete = [line for line in lines if line.endswith("\n")]
+    keep = complete[:1] + [line for line in complete[1:] if int(line.split(",", 1)[0]) <= step]
+    with open(path, "w", newline="") as f:
+        f.writelines(keep)
+
+
+def logged_step(run_dir):
+    """The step of the last whole row of run_dir's progress.csv (0 without one)."""
+    path = os.path.join(run_dir, "progress.csv")
+    if not os.path.isfile(path):
+        return 0
+    with open(path, newline="") as f:
+        lines = [line for line in f.read().splitlines(keepends=True)[1:] if line.endswith("\n")]
+    step = lines[-1].split(",", 1)[0] if lines else ""
+    return int(step) if step.isdigit() else 0
+
+
+def finished_without_checkpoint(run_dir):
+    """A run folder that reached its budget (config.json's steps) and has no checkpoint.pt: the
+    form results are kept in. Such a run is complete; starting it over would only erase it."""
+    if os.path.isfile(os.path.join(run_dir, "checkpoint.pt")):
+        return False
+    try:
+        steps = read_config(os.path.join(run_dir, "config.json"))["steps"]
+    except (OSError, ValueError, KeyError):
+        return False
+    return logged_step(run_dir) >= steps
+
+
+class CheckpointError(Exception):
+    """A run folder's checkpoint or buffer file is missing or damaged."""
+
+
+def first_line(error):
+    text = str(error).strip().splitlines()
+    return f"{type(error).__name__}: {text[0]}" if text else type(error).__name__
+
