@@ -768,7 +768,7 @@ def main():
     if args.only in (None, "one-agent"):
         bench_one_agent(*((2_000, 2, 2) if args.quick else (100_000, 12, 7)))
     if args.only in (None, "threads"):
-        bench_threads(*((2_000, 20, 2, 64) if args.quick else (10_000, 300, 7, 256)))
+        bench_threads(*((2_000, 20, 2, 64) if args.quick else (10_000, 300, 15, 256)))
     if args.only in (None, "checkpoint"):
         bench_checkpoint(*(([100, 10_000], 100_000, 1) if args.quick else ([100, 100_000, 1_000_000], 5_000_000, 3)))
 

@@ -182,9 +182,10 @@ class Run:
         self.saved_at = time.monotonic()
         while self.step < stop and not self.stop_requested:
             # --- act, and store what the policy did with the snapshot psi of the policy that did it;
-            # before learning starts that is the initial actors (the README's "Departures")
-            with one_thread():  # batch 1: more threads only add their start-up
-                actions, psi = learner.act(self.obs)
+            # before learning starts that is the initial actors (the README's "Departures"). Batch 1
+            # costs the same on any thread count, and switching the count every step would restart
+            # torch's thread pool before each update (4 % of a step on 2 threads)
+            actions, psi = learner.act(self.obs)
             next_obs, next_state, rew, terminated, truncated = self.env.step(actions)
             # next_obs is the real final observation when the episode ends, truncated or not
             buf.add(self.obs, actions, rew, next_obs, self.state, next_state, terminated, psi)
@@ -205,7 +206,7 @@ class Run:
             # a row follows every evaluation too, so that none is overwritten before it is logged
             evaluated = self.step % args.eval_every == 0 or self.step == args.steps
             if evaluated:
-                with one_thread():
+                with one_thread():  # episodes of batch-1 steps: one thread, one switch per evaluation
                     self.last_eval = (self.step, *evaluate(learner, self.eval_env, args.seed, args.eval_episodes))
             if evaluated or self.step % args.log_every == 0:
                 elapsed = time.perf_counter() - clock
