@@ -336,7 +336,6 @@ def window_fidelity(cached, fresh, zeta_eff):
     return violation, lag
 
 
-
 # --- the run folder: settings, CSV rows, errors --------------------------------------------
 
 # settings (config.json's keys) that only some runs read: (who reads them, whether a run with these
