@@ -8,7 +8,8 @@ Algorithm 1 of the paper, line by line:
     C(tau) = 1/N sum_i d_i(tau)            policy_drift
     C-bar_t = median C(tau) over B         median_drift
     zeta_{t+1} = kappa zeta_t, zeta_t / kappa or zeta_t       adapt_radius
-        (controllers beyond the paper, with a fixed point: quantile_radius, consistency_radius)
+        (controllers beyond the paper, with a fixed point: quantile_radius, consistency_radius
+         on window_median)
     W_t = {tau in B : C(tau) <= zeta_t}    consistency_window
     p(tau) = (delta(tau) + eps)^alpha      td_priority
     P(tau) = p(tau) / sum_{W_t} p          sample_indices
@@ -41,8 +42,9 @@ Safeguards beyond Algorithm 1 (each can be switched off; the README's "Departure
     until it holds at least that many of the lowest-drift rows. The radius used is `zeta_eff`.
   * Drift is cached per row and refreshed for the sampled batch and, every `refresh_every` updates,
     one pass over refresh_rows * refresh_every rows: first the rows whose age passed a power of two
-    since the last pass (`age_refresh`), then a round-robin sweep (`refresh_rows="all",
-    refresh_every=1` recomputes the whole buffer each update: Algorithm 1 taken literally).
+    since the last pass (`age_refresh`, `aged_rows`), then a round-robin sweep (`round_robin_rows`;
+    `refresh_rows="all", refresh_every=1` recomputes the whole buffer each update: Algorithm 1
+    taken literally).
 """
 
 import bisect
