@@ -554,7 +554,7 @@ def noise_markdown(evaluations, runs_dir, block=10):
         se = r["std"] / np.sqrt(block)
         lines.append(f"| `{os.path.basename(e['run_dir'].rstrip('/'))}` | {e['step']} | {e['episodes']} | {e['seed']} | "
                      f"{r['mean']:.2f} | {r['std']:.2f} | {se:.2f} | {blocks.std(ddof=1):.2f} ({len(blocks)} blocks, "
-                     f"{blocks.min():.1f} to {blocks.max():.1f}) | {sd:.2f} ({dof}) | {se ** 2 / sd ** 2:.2f} |")
+                     f"{blocks.min():.1f} to {blocks.max():.1f}) | {sd:.2f} ({dof}) | {se ** 2 / sd ** 2:.3g} |")
     lines += ["", f"Returns are the {', '.join(sorted({AGGREGATION[e['env']] for e in evaluations}))} over agents. "
               "The share is the variance of one block mean over the pooled seed variance of final returns."]
     return "\n".join(lines) + "\n"
