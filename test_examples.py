@@ -25,3 +25,13 @@ def test_sac_pendulum_runs_a_few_hundred_steps(tmp_path, flags):
     assert out.read_text().splitlines()[0] == "step,eval_return,window_frac,zeta"
     if "--window-frac" in flags:
         assert rows[-1][2] < 0.6  # the quantile window binds
+
+
+def test_an_existing_out_is_refused_in_one_line(tmp_path, capsys):
+    out = tmp_path / "eval.csv"
+    out.write_text("kept")
+    with pytest.raises(SystemExit) as e:
+        example().main(["--total-timesteps", "300", "--learning-starts", "150", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "exists already" in err and len(err.strip().splitlines()) == 1
+    assert out.read_text() == "kept"

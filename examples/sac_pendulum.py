@@ -27,6 +27,7 @@ from pcper import CONTROLLERS, STRATEGIES, ReplayBuffer  # noqa: E402
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.error = lambda message: p.exit(2, f"{p.prog}: error: {message}\n")  # one line, no usage dump
     p.add_argument("--replay", choices=list(STRATEGIES)[:4], default="pcper", help="uniform, per, pc or pcper")
     p.add_argument("--controller", choices=CONTROLLERS, default="paper", help="how zeta moves (pc, pcper)")
     p.add_argument("--window-frac", type=float, default=0.25, help="the quantile controller's window share")
@@ -45,6 +46,8 @@ def parse_args(argv=None):
     args = p.parse_args(argv)
     if args.learning_starts < args.batch_size or args.total_timesteps <= args.learning_starts:
         p.error("need --batch-size <= --learning-starts < --total-timesteps")
+    if args.out and os.path.exists(args.out):  # it may be a committed result
+        p.error(f"--out {args.out} exists already: name a new file")
     return args
 
 
