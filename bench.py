@@ -1,8 +1,8 @@
 """What PC-PER and the other strategies cost, each figure against a baseline measured in the same run.
 
-    python bench.py            # everything below at full size (about 15 minutes); writes results/cost.md, cost.png
-    python bench.py --quick    # small sizes, few iterations, nothing written: a smoke run (seconds)
-    python bench.py --only cost --out /tmp/cost
+    python bench.py            # everything below at full size (about 15 minutes), printed
+    python bench.py --quick    # small sizes, few iterations: a smoke run (seconds)
+    python bench.py --only cost --out /tmp/cost    # also writes /tmp/cost/cost.md and cost.png
 
 Four parts:
 - replay: one buffer iteration (update_radius, sample(128), update(idx, td_error, psi_new)) for
@@ -16,7 +16,7 @@ Four parts:
   training loop in steps per second per strategy; and the flat index's pcper iteration against
   the ladder's, by buffer size (also alone: --only flat; the replay side's share at 1e6 rows and 3
   agents alone, every strategy's run alive and taking turns: --only share); and the window's violation rate under each drift refresh, read from
-  the runs in results/window_checks (also alone: --only fidelity, which rewrites only that section);
+  the runs in results/window_checks (also alone: --only fidelity, which with --out DIR --overwrite rewrites only that section of DIR/cost.md);
 - checkpoint: the size of run.py's checkpoint files and the time to write and read them, by rows
   stored in a buffer of the paper's capacity."""
 
@@ -738,14 +738,20 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="small sizes and few iterations (smoke run)")
     parser.add_argument("--iters", type=int, default=3000, help="timed iterations per replay case")
-    parser.add_argument("--out", default=None, help="where cost.md and cost.png go (default: results; "
-                        "none with --quick)")
+    parser.add_argument("--out", default=None, help="also write cost.md and cost.png to this folder (default: print "
+                        "only); an existing cost.md there is kept unless --overwrite")
+    parser.add_argument("--overwrite", action="store_true", help="replace (or, with --only fidelity, update) the "
+                        "cost.md in --out")
     parser.add_argument("--only", choices=["replay", "masac", "cost", "share", "flat", "fidelity", "checkpoint",
                                            "threads", "one-agent", "eval-share"],
                         default=None,
                         help="run one section")
     args = parser.parse_args()
-    out = args.out or (None if args.quick else "results")
+    out = args.out
+    writes = args.only in (None, "cost", "fidelity")
+    if out and writes and os.path.exists(os.path.join(out, "cost.md")) and not args.overwrite:
+        parser.exit(2, f"bench.py: error: --out {out} holds a cost.md already (it may be a committed result): "
+                       "give another --out, or --overwrite\n")
     if args.only in (None, "replay"):
         bench_replay(*(([10_000], 200) if args.quick else ([100_000, 1_000_000], args.iters)))
     if args.only in (None, "masac"):
