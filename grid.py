@@ -34,9 +34,17 @@ def pending(planned):
             raise ValueError(f"{existing} finished its {done} steps and has no checkpoint.pt to continue from "
                              f"(results are kept without them): it cannot go on to {job_args.steps}; give "
                              "another --runs-dir for a longer run")
-        jobs.append(["--resume", existing, "--steps", str(job_args.steps),
-                     "--checkpoint-minutes", str(job_args.checkpoint_minutes)] if existing else job)
+        jobs.append(resume_job(existing, job_args) if existing else job)
     return jobs
+
+
+def resume_job(existing, args):
+    """The argv that continues the run in folder existing with the grid's budget and its launch
+    flags (--stop-at, --checkpoint-minutes, --no-progress): the run's settings come from its folder."""
+    job = ["--resume", existing, "--steps", str(args.steps), "--checkpoint-minutes", str(args.checkpoint_minutes)]
+    if args.stop_at is not None:
+        job += ["--stop-at", str(args.stop_at)]
+    return job + ([] if args.progress else ["--no-progress"])
 
 
 def find_run(args):

@@ -49,6 +49,15 @@ def test_grid_runs_skips_complete_and_resumes_interrupted(tmp_path):
     assert mtimes == {f: os.path.getmtime(tmp_path / f / "progress.csv") for f in folders}
 
 
+def test_a_grid_resumes_an_interrupted_run_with_its_own_stop_at_and_no_progress_bar(tmp_path, capsys):
+    flags = [*TINY, "--runs-dir", str(tmp_path), "--steps", "200", "--replay", "uniform"]
+    stopped = run.main([*flags, "--seed", "1", "--stop-at", "60"])
+    capsys.readouterr()
+    run.main([*flags, "--seeds", "1,2", "--stop-at", "150"])
+    assert rows(stopped)[-1]["step"] == "150"  # the resumed run stops where the grid says, too
+    assert "step/s" not in capsys.readouterr().err  # --no-progress reaches the resumed run
+
+
 def test_a_finished_run_kept_without_its_checkpoint_is_complete_never_started_over(tmp_path, capsys):
     # results are committed as config.json, progress.csv and timing.csv: no checkpoint, no buffer
     flags = [*TINY, "--runs-dir", str(tmp_path), "--steps", "60", "--replay", "uniform", "--seeds", "1"]
