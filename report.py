@@ -560,6 +560,13 @@ def noise_markdown(evaluations, runs_dir, block=10):
     return "\n".join(lines) + "\n"
 
 
+def write_text(path, text):
+    """Write a subcommand's --out file, making its folder first."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as f:
+        f.write(text)
+
+
 def noise_main(argv):
     p = subcommand_parser("noise", "How noisy an evaluation is, against the seed-to-seed SD of a study.")
     p.add_argument("evaluations", nargs="+", metavar="EVAL.json", help="files from python run.py evaluate --out")
@@ -578,8 +585,7 @@ def noise_main(argv):
     except (OSError, ValueError) as e:
         p.error(f"EVAL.json cannot be read ({type(e).__name__}: {e})")
     text = noise_markdown(evaluations, a.seeds_from, a.block)
-    with open(a.out, "w") as f:
-        f.write(text)
+    write_text(a.out, text)
     print(text, end="")
     return a.out
 
@@ -648,8 +654,7 @@ def confirm_main(argv):
     if os.path.exists(a.out) and not a.overwrite:
         p.error(f"--out {a.out} exists already: give another, or --overwrite")
     text = confirm_markdown(load_runs(a.runs_dir), a.ours, a.primary, a.secondary, a.curve)
-    with open(a.out, "w") as f:
-        f.write(text)
+    write_text(a.out, text)
     print(text, end="")
     return a.out
 
@@ -699,12 +704,13 @@ def long_markdown(runs, ours, other, budgets, window, rise):
         cells = [f"{x.mean():.2f} ± {x.std(ddof=1):.2f}" if len(x) > 1 else f"{x.mean():.2f}" for x in at[name]]
         lines.append(f"| {name} | {'none' if plateau is None else f'{plateau:,}'} | " + " | ".join(cells) + " |")
     diffs = [float(a.mean() - b.mean()) for a, b in zip(at[ours], at[other])]
+    n_seeds = min(len(rs) for rs in arms.values())
     order = lambda d: f"{ours} above" if d > 0 else f"{other} above"
     lines += ["", f"{ours} minus {other}: " + "; ".join(f"{b // 1000}k {d:+.2f} ({order(d)})"
                                                          for b, d in zip(budgets, diffs)) + ".",
               f"The order at {budgets[0] // 1000}k " + ("holds at every later budget." if all(
                   (d > 0) == (diffs[0] > 0) for d in diffs) else "does not hold at every later budget."),
-              f"With {min(len(rs) for rs in arms.values())} seeds a side this describes; it tests nothing."]
+              f"With {n_seeds} seed{'s' if n_seeds != 1 else ''} a side this describes; it tests nothing."]
     return "\n".join(lines) + "\n"
 
 
@@ -766,8 +772,7 @@ def long_main(argv):
     if runs and max(budgets) > min(r["steps"] for r in runs):
         p.error(f"--budgets {max(budgets)} is beyond the {min(r['steps'] for r in runs)} steps some finished run has")
     text = long_markdown(runs, a.ours, a.other, budgets, a.window, a.rise)
-    with open(a.out, "w") as f:
-        f.write(text)
+    write_text(a.out, text)
     plot_long(runs, [a.ours, a.other], a.out[:-3] + ".png", a.window)
     print(text, end="")
     return a.out

@@ -332,8 +332,29 @@ def test_confirm_tests_the_primary_alone_and_holm_among_the_secondary(tmp_path):
     assert "**H1**, pcper against per, final return: +3.00" in text and "(two-sided, alone): better (n = 6 vs 6)" in text
     assert "- pcper against uniform, final return: +0.50" in text and "- pcper against per, curve mean: +1.50" in text
     assert text.count("Holm") >= 3
+    out = tmp_path / "new" / "confirm.md"
+    run.main(["report", "confirm", str(tmp_path), "--ours", "pcper", "--primary", "per", "--out", str(out)])
+    assert "**H1**" in out.read_text()
     alone = report.confirm_markdown(report.load_runs(tmp_path), "pcper", "per", [], curve=False)
     assert "**H1**" in alone and "Secondary" not in alone
+
+
+def test_noise_sets_the_evaluation_s_spread_beside_the_pooled_seed_sd(tmp_path):
+    study = tmp_path / "study"
+    for seed, (a, b) in enumerate([(-10, -20), (-12, -21), (-14, -22)]):  # seed variances 4 and 1
+        fake_run(study, "spread", "per", seed, [a] * 20)
+        fake_run(study, "spread", "uniform", seed, [b] * 20)
+    returns = [0.0] * 10 + [2.0] * 10  # two 10-episode blocks, means 0 and 2
+    std = float(np.std(returns, ddof=1))
+    evaluation = dict(run_dir="runs/spread__per__9__x", step=2000, env="spread", episodes=20, seed=9,
+                      mean=dict(mean=1.0, std=std, returns=returns), sum=dict(mean=3.0, std=3 * std, returns=returns))
+    (tmp_path / "e.json").write_text(json.dumps(evaluation))
+    out = tmp_path / "new" / "noise.md"
+    run.main(["report", "noise", str(tmp_path / "e.json"), "--seeds-from", str(study), "--out", str(out)])
+    row = next(line for line in out.read_text().splitlines() if "spread__per__9__x" in line)
+    se, pooled = std / np.sqrt(10), np.sqrt((2 * 4 + 2 * 1) / 4)
+    assert (f"| 2000 | 20 | 9 | 1.00 | {std:.2f} | {se:.2f} | {np.sqrt(2):.2f} (2 blocks, 0.0 to 2.0) | "
+            f"{pooled:.2f} (4) | {se ** 2 / pooled ** 2:.3g} |") in row
 
 
 def test_long_finds_each_plateau_and_the_order_at_each_budget(tmp_path, capsys):
@@ -343,7 +364,7 @@ def test_long_finds_each_plateau_and_the_order_at_each_budget(tmp_path, capsys):
     for seed in range(3):
         fake_run(tmp_path, "spread", "pcper", seed, [v + 0.1 * seed for v in ramp])
         fake_run(tmp_path, "spread", "per", seed, [-12 + 0.1 * seed] * 40)
-    out = tmp_path / "long.md"
+    out = tmp_path / "new" / "long.md"  # a folder that does not exist yet is made
     run.main(["report", "long", str(tmp_path), "--ours", "pcper", "--other", "per", "--budgets", "1000,2000,4000",
               "--out", str(out)])
     text = out.read_text()
@@ -353,7 +374,7 @@ def test_long_finds_each_plateau_and_the_order_at_each_budget(tmp_path, capsys):
     # at 1000 steps the evaluations at 900 and 1000 (-13.5 and -13, plus 0.1 on average) against -11.9;
     # from 1800 on, -9.9 against -11.9
     assert "1k -1.25 (per above); 2k +2.00 (pcper above); 4k +2.00 (pcper above)" in text
-    assert "does not hold at every later budget" in text and (tmp_path / "long.png").exists()
+    assert "does not hold at every later budget" in text and (tmp_path / "new" / "long.png").exists()
     assert "descriptive" in text and "tests nothing" in text
 
 
