@@ -490,7 +490,7 @@ def write_report(runs_dir, out, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
     """table.md and, per task and budget, the figures, from the runs in runs_dir."""
     runs = load_runs(runs_dir)
     if not runs:
-        raise SystemExit(f"report: no runs (config.json + progress.csv) under {runs_dir}")
+        raise ValueError(f"no runs (config.json + progress.csv) under {runs_dir}")
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, "table.md"), "w") as f:
         f.write(table_markdown(runs, fraction, random_dir))
@@ -599,11 +599,11 @@ def confirm_markdown(runs, ours, primary, secondary, curve, level=LEVEL):
     and budget."""
     table, unfinished, _ = cells(runs)
     if len(table) != 1:
-        raise SystemExit(f"report confirm: expected the runs of one task and budget; got {sorted(table)}")
+        raise ValueError(f"expected the runs of one task and budget; got {sorted(table)}")
     (env, budget), by_replay = next(iter(table.items()))
     missing = [n for n in (ours, primary, *secondary) if n not in by_replay]
     if missing:
-        raise SystemExit(f"report confirm: no finished runs of {missing} (present: {sorted(by_replay)})")
+        raise ValueError(f"--ours, --primary, --secondary: no finished runs of {missing} (present: {sorted(by_replay)})")
     value = lambda name, key: np.array([s[key] for _, s in sorted(by_replay[name].items())])
     a, b = value(ours, "final"), value(primary, "final")
     p, (low, high) = welch(a, b, level)
@@ -653,7 +653,10 @@ def confirm_main(argv):
         p.error(f"{a.runs_dir}: not a folder")
     if os.path.exists(a.out) and not a.overwrite:
         p.error(f"--out {a.out} exists already: give another, or --overwrite")
-    text = confirm_markdown(load_runs(a.runs_dir), a.ours, a.primary, a.secondary, a.curve)
+    try:
+        text = confirm_markdown(load_runs(a.runs_dir), a.ours, a.primary, a.secondary, a.curve)
+    except ValueError as e:  # runs that do not make the comparison asked for
+        p.error(str(e))
     write_text(a.out, text)
     print(text, end="")
     return a.out
@@ -682,13 +685,14 @@ def long_markdown(runs, ours, other, budgets, window, rise):
     at the later ones. runs: load_runs' finished runs of one task."""
     envs = {r["env"] for r in runs}
     if len(envs) != 1:
-        raise SystemExit(f"report long: expected the runs of one task; got {sorted(envs)}")
+        raise ValueError(f"expected the runs of one task; got {sorted(envs)}")
     env = envs.pop()
     aggregation = AGGREGATION[env]
     arms = {name: sorted((r for r in runs if r["replay"] == name), key=lambda r: r["seed"]) for name in (ours, other)}
     missing = [n for n, rs in arms.items() if not rs]
     if missing:
-        raise SystemExit(f"report long: no finished runs of {missing} (present: {sorted({r['replay'] for r in runs})})")
+        raise ValueError(f"--ours, --other: no finished runs of {missing} "
+                         f"(present: {sorted({r['replay'] for r in runs})})")
     seeds = "; ".join(f"{n}, seeds {', '.join(str(r['seed']) for r in rs)}" for n, rs in arms.items())
     lines = [f"Where the curves flatten, {env} ({aggregation} over agents), descriptive: {seeds}.", "",
              f"Plateau step: the first step at which the mean over seeds of the {window} evaluations ending "
@@ -771,7 +775,10 @@ def long_main(argv):
     runs = [r for r in load_runs(a.runs_dir) if not r["damaged"] and r["reached"] >= r["steps"]]
     if runs and max(budgets) > min(r["steps"] for r in runs):
         p.error(f"--budgets {max(budgets)} is beyond the {min(r['steps'] for r in runs)} steps some finished run has")
-    text = long_markdown(runs, a.ours, a.other, budgets, a.window, a.rise)
+    try:
+        text = long_markdown(runs, a.ours, a.other, budgets, a.window, a.rise)
+    except ValueError as e:
+        p.error(str(e))
     write_text(a.out, text)
     plot_long(runs, [a.ours, a.other], a.out[:-3] + ".png", a.window)
     print(text, end="")
@@ -807,7 +814,10 @@ def main(argv=None):
     if a.out and os.path.isfile(os.path.join(out, "table.md")) and not a.overwrite:
         p.error(f"--out {out} holds a report already (it may be a committed result): give another --out, "
                 "or --overwrite")
-    out = write_report(a.runs_dir, out, a.final_fraction, a.random)
+    try:
+        out = write_report(a.runs_dir, out, a.final_fraction, a.random)
+    except ValueError as e:  # no runs there
+        p.error(str(e))
     print(f"report written to {out}", file=sys.stderr)
     return out
 

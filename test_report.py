@@ -307,7 +307,7 @@ def test_bad_final_fraction_is_one_line(capsys, tmp_path):
 def test_report_of_an_empty_folder_says_so(tmp_path):
     proc = subprocess.run([sys.executable, os.path.join(HERE, "run.py"), "report", str(tmp_path)], cwd=HERE,
                           capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0 and "no runs" in proc.stderr and "Traceback" not in proc.stderr
+    assert proc.returncode == 2 and "no runs" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
 
 
 def test_a_damaged_progress_csv_is_named_as_damaged(tmp_path):
@@ -335,6 +335,9 @@ def test_confirm_tests_the_primary_alone_and_holm_among_the_secondary(tmp_path):
     out = tmp_path / "new" / "confirm.md"
     run.main(["report", "confirm", str(tmp_path), "--ours", "pcper", "--primary", "per", "--out", str(out)])
     assert "**H1**" in out.read_text()
+    with pytest.raises(SystemExit) as e:
+        run.main(["report", "confirm", str(tmp_path), "--ours", "pcper", "--primary", "is", "--out", str(tmp_path / "c.md")])
+    assert e.value.code == 2 and not (tmp_path / "c.md").exists()
     alone = report.confirm_markdown(report.load_runs(tmp_path), "pcper", "per", [], curve=False)
     assert "**H1**" in alone and "Secondary" not in alone
 
@@ -383,6 +386,7 @@ def test_long_finds_each_plateau_and_the_order_at_each_budget(tmp_path, capsys):
     (["--budgets", "1k"], "--budgets must be comma-separated whole steps"),
     (["--budgets", "9000"], "is beyond the 4000 steps"),
     (["--budgets", "1000", "--window", "0"], "--window must be >= 1"),
+    (["--budgets", "1000", "--ours", "pcper"], "--ours, --other: no finished runs of ['pcper'] (present: ['per'])"),
 ])
 def test_long_refuses_bad_input_in_one_line(tmp_path, capsys, flags, message):
     fake_run(tmp_path, "spread", "per", 0, [-12] * 40)
