@@ -1,7 +1,9 @@
 """Grids and reports: expansion of --replay/--seeds, skipping and resuming, aggregation on synthetic
-progress.csv files with known means and stds, the improvement metric, and the plots."""
+progress.csv files with known means and stds, the improvement metric, the plots, and every committed
+report recomputed from the committed runs."""
 
 import csv
+import glob
 import json
 import os
 import subprocess
@@ -395,3 +397,35 @@ def test_long_refuses_bad_input_in_one_line(tmp_path, capsys, flags, message):
                   str(tmp_path / "x.md"), *flags])
     err = capsys.readouterr().err
     assert e.value.code == 2 and message in err and len(err.strip().splitlines()) == 1 and not (tmp_path / "x.md").exists()
+
+
+# --- the committed results: every report recomputes, byte for byte, from the committed runs ----
+
+STUDIES = sorted(d for d in os.listdir(os.path.join(HERE, "results"))
+                 if os.path.isfile(os.path.join(HERE, "results", d, "table.md")))
+
+
+@pytest.mark.parametrize("study", STUDIES)
+def test_every_committed_table_recomputes_from_the_committed_runs(study, monkeypatch):
+    monkeypatch.chdir(HERE)
+    with open(f"results/{study}/table.md") as f:
+        assert report.table_markdown(report.load_runs(f"results/{study}/runs")) == f.read()
+
+
+@pytest.mark.parametrize("committed, argv", [
+    ("results/eval_noise/noise.md", ["noise", *sorted(glob.glob(os.path.join(HERE, "results/eval_noise/*.json"))),
+                                     "--seeds-from", "results/spread_window/runs"]),
+    ("results/hopper_noise/noise.md", ["noise", *sorted(glob.glob(os.path.join(HERE, "results/hopper_noise/*.json"))),
+                                       "--seeds-from", "results/hopper_window/runs"]),
+    ("results/spread_confirm/confirm.md", ["confirm", "results/spread_confirm/runs", "--ours", "pcper quantile f=0.2",
+                                           "--primary", "per", "--secondary", "uniform", "--curve"]),
+    ("results/spread_long/long.md", ["long", "results/spread_long/runs", "--ours", "pcper quantile f=0.2", "--other",
+                                     "per", "--budgets", "25000,50000,75000,100000"]),
+])
+def test_the_committed_noise_confirm_and_long_reports_recompute_by_their_commands(committed, argv, tmp_path,
+                                                                                  monkeypatch, capsys):
+    monkeypatch.chdir(HERE)  # the commands of results/README.md, run from the repository's root
+    out = tmp_path / os.path.basename(committed)
+    run.main(["report", *argv, "--out", str(out)])
+    with open(committed) as f:
+        assert out.read_text() == f.read()
