@@ -727,6 +727,7 @@ class ReplayBuffer:
         self._psi_columns, self._psi_in_columns = _snapshot_columns(self._field, kind)
         self._act_starts = np.cumsum([0] + self.act_dims[:-1])
         self._one_row_sizes = _one_row_sizes(self._field, self.obs_dims, self.act_dims)
+        self._one_row_bound = _one_row_bound(self._field, width)
         self.drift = np.zeros(self.capacity, np.float32)  # the cached C(tau) per row
         # per row: insertion count (for replay age) and update count when its drift was computed
         # (staleness), side by side so a batch's logging figures cost one gather
@@ -1210,15 +1211,18 @@ def _refresh_call(psi_fn, joint, single, n_agents):
     return lambda obs: [returned(psi_fn(i, o), "(agent, obs)") for i, o in enumerate(obs)]
 
 
-def _one_row_pieces(field, kind, t):
-    """The pieces of one transition t in the record's field order (per-agent fields agent by agent)."""
-    per_agent = {"obs": t["obs"], "next_obs": t["next_obs"], "act": t["act"]}
+def _one_row_pieces(field, kind, t, single):
+    """The pieces of one transition t in the record's field order (per-agent fields agent by agent;
+    a one-agent buffer's are the arrays themselves)."""
+    wrap = (lambda x: [x]) if single else (lambda x: x)
+    per_agent = {"obs": wrap(t["obs"]), "next_obs": wrap(t["next_obs"]), "act": wrap(t["act"])}
+    psi = wrap(t["psi"])
     pieces = []
     for name in field:
         if name in per_agent:
             pieces += per_agent[name]
         elif name in POLICY_KINDS[kind][0]:
-            pieces += [p[name] for p in t["psi"]]
+            pieces += [p[name] for p in psi]
         elif t[name] is not None:
             pieces.append(t[name])
     return pieces
@@ -1241,36 +1245,43 @@ def _one_row_sizes(field, obs_dims, act_dims):
 
 def _pack_add(buf, t):
     """add's transitions t (its arguments, by name) as float32 records (n, record width), checked."""
-    if buf.single:
-        t = dict(t, obs=[t["obs"]], act=[t["act"]], next_obs=[t["next_obs"]],
-                 psi=_one_agent("psi", t["psi"], True, buf.kind), rew=np.reshape(_array("rew", t["rew"]), (-1, 1)))
     # one transition (every environment step's add): a quick pack; anything it cannot vouch for
     # goes through _pack, which names what is wrong
-    row = _pack_one(buf._field, buf._one_row_sizes, buf.kind, t)
+    row = _pack_one(buf._field, buf._one_row_sizes, buf._one_row_bound, buf.kind, buf.single, t)
     if row is None:
+        if buf.single:
+            t = dict(t, obs=[t["obs"]], act=[t["act"]], next_obs=[t["next_obs"]], psi=_one_agent("psi", t["psi"], True,
+                     buf.kind), rew=np.reshape(_array("rew", t["rew"]), (-1, 1)))
         row = _pack(buf._field, buf.obs_dims, buf.act_dims, buf.state_dim, buf.kind, t)
     if len(row) > buf.capacity:
         raise ValueError(f"cannot add {len(row)} rows to a buffer of capacity {buf.capacity}")
     return row
 
 
-def _pack_one(field, sizes, kind, t):
+def _one_row_bound(field, width):
+    """Per record column, the largest |value| one row may hold: 1 for the actions, float32's
+    largest elsewhere, so that one comparison finds non-finite values and actions out of range."""
+    bound = np.full(width, np.finfo(np.float32).max, np.float32)
+    bound[field["act"]] = 1.0
+    return bound
+
+
+def _pack_one(field, sizes, bound, kind, single, t):
     """One transition packed into a (1, record width) float32 record, or None when it is not plainly
     one well-formed row (then _pack checks it and names the problem)."""
     term = t["terminated"]
     if not isinstance(term, (bool, np.bool_)) and not (isinstance(term, (int, np.integer)) and term in (0, 1)):
         return None
     try:
-        pieces = [np.ravel(np.asarray(x, np.float32)) for x in _one_row_pieces(field, kind, t)]
+        pieces = _one_row_pieces(field, kind, t, single)
+        if [math.prod(np.shape(x)) for x in pieces] != sizes:
+            return None
+        row = np.concatenate(pieces, axis=None, dtype=np.float32)
     except Exception:  # ragged lists, strings, tensors with a graph, missing keys: _pack says which
         return None
-    if len(pieces) != len(sizes) or any(len(p) != s for p, s in zip(pieces, sizes)):
+    if not (np.abs(row) <= bound).all():  # NaN compares false
         return None
-    row = np.concatenate(pieces)[None, :]
-    act = row[:, field["act"]]
-    if not np.isfinite(row).all() or act.min() < -1 or act.max() > 1:
-        return None
-    return row
+    return row[None, :]
 
 
 def _check_idx(idx, size):
