@@ -1249,9 +1249,9 @@ def _pack_add(buf, t):
     # goes through _pack, which names what is wrong
     row = _pack_one(buf._field, buf._one_row_sizes, buf._one_row_bound, buf.kind, buf.single, t)
     if row is None:
-        if buf.single:
-            t = dict(t, obs=[t["obs"]], act=[t["act"]], next_obs=[t["next_obs"]], psi=_one_agent("psi", t["psi"], True,
-                     buf.kind), rew=np.reshape(_array("rew", t["rew"]), (-1, 1)))
+        if buf.single:  # _pack reads per-agent lists
+            t = dict(t, obs=[t["obs"]], act=[t["act"]], next_obs=[t["next_obs"]],
+                     psi=_one_agent("psi", t["psi"], True, buf.kind), rew=np.reshape(_array("rew", t["rew"]), (-1, 1)))
         row = _pack(buf._field, buf.obs_dims, buf.act_dims, buf.state_dim, buf.kind, t)
     if len(row) > buf.capacity:
         raise ValueError(f"cannot add {len(row)} rows to a buffer of capacity {buf.capacity}")
