@@ -82,7 +82,7 @@ CONSISTENCY_TARGET = 1.0
 
 FAN = 32  # rows per block, and children per node of the ladder index's hierarchy
 MAX_RUNGS = 1023  # the ladder's size limit: the ladder index keeps a sum per block and rung
-TOP = 1024  # the hierarchy stops once a level has at most this many nodes (one cumsum draws there)
+TOP = 4096  # the hierarchy stops once a level has at most this many nodes (one cumsum draws there)
 _TINY, _HUGE = float(np.finfo(np.float32).tiny), float(np.finfo(np.float32).max)  # priorities are float32
 
 
@@ -164,9 +164,11 @@ def median_drift(drift, median_rows, rng, measured=None):
     sub = drift[start::stride] if measured is None else drift[start::stride][measured[start::stride]]
     if not len(sub):
         return float("nan")
-    # an odd count, so the median is one row's drift; copied, so the strided read is made once and
-    # the partition runs on contiguous memory
-    sub = np.array(sub[:len(sub) - 1 + len(sub) % 2])
+    # an odd count, so the median is one row's drift; a strided read is copied (the mask has copied
+    # already), so the read is made once, the partition runs on contiguous memory and drift is kept
+    sub = sub[:len(sub) - 1 + len(sub) % 2]
+    if measured is None:
+        sub = np.array(sub)
     sub.partition(len(sub) // 2)
     return float(sub[len(sub) // 2])
 
@@ -315,8 +317,8 @@ class Measured:
         return self.size - self.count
 
     def added(self, rows, size):
-        """rows (m,), distinct, now hold new transitions, and `size` rows are stored. Rows never
-        stored are unflagged, so only overwritten measured rows change the count."""
+        """rows (m,) or a slice, distinct, now hold new transitions, and `size` rows are stored. Rows
+        never stored are unflagged, so only overwritten measured rows change the count."""
         self.count -= int(np.count_nonzero(self.flags[rows]))
         self.flags[rows] = False
         self.size = size
@@ -330,6 +332,7 @@ class Measured:
 # Both indexes answer the same questions about the rows stored (n of them), for the window at a rung
 # (`ladder` None: the strategy has no window, and every stored row is in it):
 #   set(rows, priority)          rows (m,) unique, whose drift the storage has just written
+#   set_one(row, priority)       the same for one row (an int): every environment step's add
 #   count(rung, n)               rows in the window
 #   held(n, measured)            the lowest and highest rungs of the stored rows' buckets, the lowest
 #                                among rows whose drift has been measured (see Measured)
@@ -355,6 +358,9 @@ class FlatIndex:
 
     def set(self, rows, priority):
         self.priority[rows] = priority
+
+    def set_one(self, row, priority):
+        self.priority[row] = priority
 
     def count(self, rung, n):
         return int(np.count_nonzero(self.window(rung, n)))
@@ -405,7 +411,9 @@ def _choose(weights, u):
     A matmul gives the prefix sums: several times faster than cumsum along a short axis.
     """
     before = weights @ _BEFORE
-    child = (before <= u[:, None]).sum(axis=1) - 1
+    # before rises along each row, so the children whose elders' mass is <= u come first and the
+    # first one that is not ends the run: argmin finds it. All <= u: argmin gives 0, the child FAN - 1.
+    child = ((before <= u[:, None]).argmin(axis=1) - 1) % FAN
     return child, u - before[np.arange(len(u)), child]
 
 
@@ -450,27 +458,30 @@ class LadderIndex:
     def set(self, rows, priority):
         """Give unique rows (m,) the bucket of their drift and priority (m,), keeping every sum in step."""
         if len(rows) == 1:
-            return self._set_one(int(rows[0]), float(np.float32(priority[0])))
+            return self.set_one(int(rows[0]), priority[0])
         bucket = self.ladder.bucket(self.drift[rows]) if self.ladder is not None else np.zeros(len(rows), np.int16)
-        priority = priority.astype(np.float32)  # the sums add exactly the values stored
-        old_bucket, old_p = self.bucket[rows], self.priority[rows].astype(np.float64)
-        new_p, blocks = priority.astype(np.float64), rows // FAN
-        # (block, bucket) as one flat index: NumPy's 1-d add.at is several times faster than 2-d
+        # the sums add exactly the float32 values stored, in float64 (float32 to float64 is exact)
+        priority = priority.astype(np.float32)
+        old_bucket, old_p, blocks = self.bucket[rows], self.priority[rows], rows // FAN
+        # (block, bucket) as one flat index: NumPy's 1-d add.at is several times faster than 2-d, and
+        # many times faster given values of the array's own dtype
         cell, flat = blocks * self._bucket_mass.shape[1], self._bucket_mass.reshape(-1)
-        np.add.at(flat, cell + old_bucket, -old_p)
-        np.add.at(flat, cell + bucket, new_p)
+        np.add.at(flat, cell + old_bucket, np.negative(old_p, dtype=np.float64))
+        np.add.at(flat, cell + bucket, priority.astype(np.float64))
         np.add.at(self._count, old_bucket, -1)
         np.add.at(self._count, bucket, 1)
         level = self._window_level
-        self._add_mass(blocks, new_p * (bucket <= level) - old_p * (old_bucket <= level))
+        inside, was_inside = priority * (bucket <= level), old_p * (old_bucket <= level)
+        self._add_mass(blocks, np.subtract(inside, was_inside, dtype=np.float64))
         self.bucket[rows], self.priority[rows] = bucket, priority
         if self._block_min is not None:
             self._used = max(self._used, int(blocks.max()) + 1)
             self._refresh_min(np.concatenate([old_bucket, bucket]), np.concatenate([blocks, blocks]))
 
-    def _set_one(self, row, priority):
+    def set_one(self, row, priority):
         """set() for one row (every environment step's add) in Python scalars: the same float64
         sums, without the dozens of array calls that cost far more than the arithmetic."""
+        priority = float(np.float32(priority))  # the sums add exactly the value stored
         bucket = bisect.bisect_left(self._zetas, float(self.drift[row])) if self.ladder is not None else 0
         old_bucket, old_p, block = int(self.bucket[row]), float(self.priority[row]), row // FAN
         self._bucket_mass[block, old_bucket] -= old_p
@@ -584,12 +595,12 @@ class LadderIndex:
         """Draw rows with P proportional to priority over buckets <= level, top node to row."""
         if self._window_level != level:
             self._move_window(level)
-        if not self._count[:level + 1].any():
-            raise ValueError(f"the window at zeta={self.ladder.zeta(level - self.ladder.R):.3g} is empty "
-                             "(min_window and clamp_zeta are off): nothing to sample")
         top = self._mass[-1]
         below = np.cumsum(top)
         if not below[-1] > 0:
+            if not self._count[:level + 1].any():
+                raise ValueError(f"the window at zeta={self.ladder.zeta(level - self.ladder.R):.3g} is empty "
+                                 "(min_window and clamp_zeta are off): nothing to sample")
             raise ValueError("the window holds no row with positive priority: nothing to sample")
         u = rng.random(batch_size) * below[-1]
         node = np.minimum(np.searchsorted(below, u, side="right"), len(top) - 1)
@@ -597,7 +608,7 @@ class LadderIndex:
         for mass in self._mass[-2::-1]:  # a node's children are one contiguous run of FAN: one take
             child, u = _choose(mass.reshape(-1, FAN).take(node, axis=0), u)
             node = node * FAN + child
-        weights = self.priority.reshape(-1, FAN).take(node, axis=0).astype(np.float64)
+        weights = self.priority.reshape(-1, FAN).take(node, axis=0)  # float32: the matmul casts to float64
         if self._count[level + 1:self._empty].any():  # some stored rows lie outside the window
             weights *= self.bucket.reshape(-1, FAN).take(node, axis=0) <= level
         child, u = _choose(weights, u)
@@ -787,17 +798,22 @@ class ReplayBuffer:
         """
         row = _pack_add(self, dict(obs=obs, act=act, rew=rew, next_obs=next_obs, state=state,
                                    next_state=next_state, terminated=terminated, psi=psi))
-        n = len(row)
-        rows = (self.ptr + np.arange(n)) % self.capacity
-        self.record[rows] = row
+        n, start = len(row), self.ptr
+        rows = (start + np.arange(n)) % self.capacity
+        at = slice(start, start + n) if start + n <= self.capacity else rows  # a slice writes faster
+        self.record[at] = row
         if self.far is not None:
-            self._far_count -= self.far[rows].sum(axis=0)
-            self.far[rows] = False
-        self.drift[rows] = 0.0
-        self.measured.added(rows, min(self.size + n, self.capacity))
-        self.index.set(rows, np.full(n, self.max_priority if self.prioritized else 1.0))
-        self.drift_at[rows] = self.n_updates
-        self.added_at[rows] = self.n_added + np.arange(n)
+            self._far_count -= self.far[at].sum(axis=0)
+            self.far[at] = False
+        self.drift[at] = 0.0
+        self.measured.added(at, min(self.size + n, self.capacity))
+        priority = self.max_priority if self.prioritized else 1.0
+        if n == 1:  # every environment step's add
+            self.index.set_one(start, priority)
+        else:
+            self.index.set(rows, np.full(n, priority))
+        self.drift_at[at] = self.n_updates
+        self.added_at[at] = np.arange(self.n_added, self.n_added + n)
         self.n_added += n
         self._added_since_pass += n
         self.ptr = (self.ptr + n) % self.capacity
@@ -818,8 +834,7 @@ class ReplayBuffer:
         td = None if td_error is None else _check_td(td_error, idx)
         drift = None
         if psi_new is not None and self.windowed:  # only pc and pcper read drift
-            new = _fresh_snapshot(_one_agent("psi_new", psi_new, self.single, self.kind), self.act_dims,
-                                  len(idx), self.kind)
+            new = _fresh_snapshot(psi_new, self.act_dims, len(idx), self.kind, self.single)
             with np.errstate(invalid="ignore", over="ignore"):  # bad input is reported just below
                 drift = self._drift(idx, new).astype(np.float32)
             # NaN or inf anywhere in psi_new makes its rows' drift NaN or inf: one check on (B,), not
@@ -830,8 +845,8 @@ class ReplayBuffer:
         new_priority, new_bucket = td_error is not None and self.prioritized, psi_new is not None and self.windowed
         rows, where = _last_draws(idx, self._slot) if new_priority or new_bucket else (None, None)
         if new_priority:  # a row drawn twice keeps its last TD error
-            priority = _check_priority(td_priority(td[where], self.alpha, self.eps), td, self.alpha)
-            self.max_priority = max(self.max_priority, float(priority.max()))
+            priority = td_priority(td[where], self.alpha, self.eps)
+            self.max_priority = max(self.max_priority, _largest_priority(priority, td, self.alpha))
         if drift is not None:  # pc, pcper
             # a row drawn twice gets the same drift (same snapshot, same policy); the cache holds at
             # most the ladder's top radius, so that the top rung's window holds every row
@@ -852,14 +867,14 @@ class ReplayBuffer:
         return self.update(idx, psi_new=psi_new)
 
     def _drift(self, idx, new):
-        """C(tau) of rows idx against new {key: (n, sum act_dims)} float64: (n,)."""
+        """C(tau) of rows idx against new {key: (n, sum act_dims)}: (n,) float64."""
         if self.index_kind == "flat":  # Algorithm 1 as written: per agent, then the mean over agents
             keys, cuts = POLICY_KINDS[self.kind][1], self._act_starts[1:]
             old = [{k: self.record[idx, self._agent_slices[k][i]] for k in keys} for i in range(self.n_agents)]
             new = [dict(zip(keys, parts)) for parts in zip(*(np.split(new[k], cuts, axis=1) for k in keys))]
             return policy_drift(old, new, self.kind)
-        # all agents in one pass: only the snapshot columns, float64 once, so no ufunc below casts
-        old = self.record[idx, self._psi_columns].astype(np.float64)
+        # all agents in one pass, only the snapshot columns (float32: the arithmetic casts to float64)
+        old = self.record[idx, self._psi_columns]
         return _drift_side_by_side(old, self._psi_in_columns, new, self.kind, self._act_starts)
 
     def set_far(self, idx, far):
@@ -932,11 +947,12 @@ class ReplayBuffer:
         if self.controller == "quantile":  # the lowest rung whose window holds window_frac of the rows
             self.rung = self.index.quantile_rung(self.window_frac, self.size)
         else:  # zeta moves by one factor of kappa: ladder_steps rungs
-            moved = (adapt_radius(self.zeta, median, self.zeta_target, self.kappa) if self.controller == "paper"
-                     else consistency_radius(self.zeta, window_median(
+            zeta = self.zeta
+            moved = (adapt_radius(zeta, median, self.zeta_target, self.kappa) if self.controller == "paper"
+                     else consistency_radius(zeta, window_median(
                          self.drift[:n], self.measured.flags[:n] if self.measured.unmeasured else None,
-                         self.zeta, self.median_rows, self.rng), self.zeta_target, self.kappa))
-            self.rung += self.ladder_steps * ((moved > self.zeta) - (moved < self.zeta))
+                         zeta, self.median_rows, self.rng), self.zeta_target, self.kappa))
+            self.rung += self.ladder_steps * ((moved > zeta) - (moved < zeta))
         if self.clamp_zeta:
             low, high = self.index.held(self.size, self.measured)
             # below the rung whose window holds min_window rows, moving zeta would not change the
@@ -971,9 +987,9 @@ class ReplayBuffer:
                 p_min = self.index.min_priority(rung, self.size)
                 weights = ((p_min / self.priority[idx]) ** self.beta()).astype(np.float32)
         # what the window saw: how old the batch is, and how stale the drift it was chosen by
-        added_at, drift_at = self._stamps.take(idx, axis=0).sum(axis=0) / batch_size
-        self._last["sample_age"] = self.n_added - float(added_at)
-        self._last["sample_staleness"] = self.n_updates - float(drift_at) if self.windowed else float("nan")
+        added_at, drift_at = self._stamps.take(idx, axis=0).sum(axis=0).tolist()
+        self._last["sample_age"] = self.n_added - added_at / batch_size
+        self._last["sample_staleness"] = self.n_updates - drift_at / batch_size if self.windowed else float("nan")
         return _batch(self.record.take(idx, axis=0), self._field, self._agent_slices, self.kind,
                       self.state_dim is not None, self.single, idx, weights)
 
@@ -1134,15 +1150,16 @@ def _snapshot(name, psi, act_dims, n, keys, kind):
 
 
 def _drift_side_by_side(old, columns, new, kind, act_starts):
-    """policy_drift with every agent's snapshot side by side: old (n, width) float64 holds the
-    snapshot fields at `columns`; new {key: (n, sum A_i)} float64. Returns C(tau) (n,)."""
+    """policy_drift with every agent's snapshot side by side: old (n, width) holds the snapshot
+    fields at `columns`; new {key: (n, sum A_i)}. Returns C(tau) (n,) float64, computed in float64
+    whatever the inputs' float type."""
     n_agents = len(act_starts)
     if kind == "gaussian":
         # every term is one action dimension's KL (times 2), >= 0 but for rounding: clipped there, a
         # row's sum over all agents' dimensions is 2N C(tau), with no per-agent pass
         terms = _twice_kl_terms(old[:, columns["mean"]], old[:, columns["log_std"]], new["mean"], new["log_std"])
         return np.maximum(terms, 0.0, out=terms).sum(axis=1) * (0.5 / n_agents)
-    diff = old[:, columns["mu"]] - new["mu"]
+    diff = np.subtract(old[:, columns["mu"]], new["mu"], dtype=np.float64)
     per_agent = np.sqrt(np.add.reduceat(diff * diff, act_starts, axis=1))
     return per_agent.sum(axis=1) * (1.0 / n_agents)
 
@@ -1274,7 +1291,7 @@ def _pack_one(field, sizes, bound, kind, single, t):
         return None
     try:
         pieces = _one_row_pieces(field, kind, t, single)
-        if [math.prod(np.shape(x)) for x in pieces] != sizes:
+        if [x.size if isinstance(x, np.ndarray) else math.prod(np.shape(x)) for x in pieces] != sizes:
             return None
         row = np.concatenate(pieces, axis=None, dtype=np.float32)
     except Exception:  # ragged lists, strings, tensors with a graph, missing keys: _pack says which
@@ -1329,12 +1346,14 @@ def _check_td(td_error, idx):
     return td
 
 
-def _check_priority(priority, td, alpha):
-    """update's new priorities, refused before anything is written where float32 cannot hold one."""
-    if priority.max() > _HUGE:
+def _largest_priority(priority, td, alpha):
+    """The largest of update's new priorities (m,), refused before anything is written where float32
+    cannot hold it."""
+    largest = float(priority.max())
+    if largest > _HUGE:
         raise ValueError(f"td_error up to {td.max():.3g} with alpha={alpha} gives a priority "
                          "beyond float32's range: nothing was written")
-    return priority
+    return largest
 
 
 def _one_agent(name, psi, single, kind):
@@ -1347,11 +1366,16 @@ def _one_agent(name, psi, single, kind):
     return [psi]
 
 
-def _fresh_snapshot(psi_new, act_dims, n, kind):
-    """update's psi_new, checked, with every agent side by side: {key: (n, sum A_i) float64}."""
+def _fresh_snapshot(psi_new, act_dims, n, kind, single):
+    """update's psi_new, checked, with every agent side by side: {key: (n, sum A_i)} of floats."""
     keys = POLICY_KINDS[kind][1]
+    if single and isinstance(psi_new, dict):  # one agent's float arrays of the right shape pass as they are
+        new = {k: psi_new.get(k) for k in keys}
+        if all(isinstance(x, np.ndarray) and x.dtype.kind == "f" and x.shape == (n, act_dims[0]) for x in new.values()):
+            return new
     return {k: np.concatenate(parts, axis=1, dtype=np.float64)
-            for k, parts in _snapshot("psi_new", psi_new, act_dims, n, keys, kind).items()}
+            for k, parts in _snapshot("psi_new", _one_agent("psi_new", psi_new, single, kind), act_dims, n, keys,
+                                      kind).items()}
 
 
 # ReplayBuffer's checkpoint: one .npz of the stored rows and every sum and scalar
