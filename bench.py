@@ -3,6 +3,7 @@
     python bench.py            # everything below at full size (about 15 minutes), printed
     python bench.py --quick    # small sizes, few iterations: a smoke run (seconds)
     python bench.py --only cost --out /tmp/cost    # also writes /tmp/cost/cost.md and cost.png
+    python bench.py --only one-agent --baseline OLD/pcper.py    # the one-agent step against another pcper.py's
 
 Four parts:
 - replay: one buffer iteration (update_radius, sample(128), update(idx, td_error, psi_new)) for
@@ -21,6 +22,7 @@ Four parts:
   stored in a buffer of the paper's capacity."""
 
 import argparse
+import importlib.util
 import math
 import os
 import time
@@ -184,14 +186,14 @@ class PlainRing:
         return self.obs[i], self.act[i], self.rew[i], self.next_obs[i], self.done[i]
 
 
-def one_agent_step_cases(rows, obs_dim=3, act_dim=1):
+def one_agent_step_cases(rows, baseline=None, obs_dim=3, act_dim=1):
     """{name: step()} for a Pendulum-shaped agent: each step adds one row and does what a learner's
     update does with the buffer (uniform sample for the plain ring; for pcper.py, update_radius,
-    sample, update with TD error and psi_new, refresh_drift, as the README says for every strategy)."""
+    sample, update with TD error and psi_new, refresh_drift, as the README says for every strategy).
+    baseline: another pcper.py module (see load_pcper), whose pcper step is one more case."""
     rng = np.random.default_rng(0)
     row = lambda: (rng.standard_normal(obs_dim).astype(np.float32), np.tanh(rng.standard_normal(act_dim)).astype(np.float32),
                    float(rng.standard_normal()), rng.standard_normal(obs_dim).astype(np.float32))
-    psi = lambda m: dict(mean=np.zeros((m, act_dim), np.float32), log_std=np.full((m, act_dim), -0.5, np.float32))
     plain = PlainRing(rows, obs_dim, act_dim)
     for _ in range(rows):
         plain.add(*row(), False)
@@ -201,28 +203,70 @@ def one_agent_step_cases(rows, obs_dim=3, act_dim=1):
         plain.sample(BATCH)
     cases = {"plain NumPy ring": plain_step}
     for strategy in ("uniform", "per", "pcper"):
-        buf = ReplayBuffer(obs_dim, act_dim, None, rows, strategy=strategy, seed=0)
-        f = lambda *shape: rng.standard_normal((rows, *shape)).astype(np.float32)
-        buf.add(f(obs_dim), np.tanh(f(act_dim)), f(), f(obs_dim), terminated=np.zeros(rows, bool),
-                psi=dict(mean=f(act_dim), log_std=f(act_dim) * 0.1 - 1, u=f(act_dim)))
+        cases[f"pcper.py {strategy}"] = one_agent_step(ReplayBuffer, strategy, rows, row, rng, obs_dim, act_dim)
+    if baseline is not None:
+        cases["baseline pcper.py pcper"] = one_agent_step(baseline.ReplayBuffer, "pcper", rows, row, rng,
+                                                                      obs_dim, act_dim)
+    return cases
 
-        def step(buf=buf):
+
+def one_agent_step(buffer, strategy, rows, row, rng, obs_dim, act_dim):
+    """A step() for a buffer of class `buffer` holding `rows` random rows, new rows from row(). A
+    pcper.py without the one-agent form (sizes as ints) is used as one agent was before it: one-element
+    lists, a reward of shape (1, 1), and the observation stored again as the state."""
+    f = lambda *shape: rng.standard_normal((rows, *shape)).astype(np.float32)
+    fill = dict(mean=f(act_dim), log_std=f(act_dim) * 0.1 - 1, u=f(act_dim))
+    psi = lambda m: dict(mean=np.zeros((m, act_dim), np.float32), log_std=np.full((m, act_dim), -0.5, np.float32))
+    acted = lambda a: dict(mean=a, log_std=np.zeros_like(a), u=a)
+    try:
+        buf = buffer(obs_dim, act_dim, None, rows, strategy=strategy, seed=0)
+    except TypeError:  # sizes must be lists there
+        buf = None
+    if buf is not None:
+        buf.add(f(obs_dim), np.tanh(f(act_dim)), f(), f(obs_dim), terminated=np.zeros(rows, bool), psi=fill)
+
+        def step():
             o, a, r, o2 = row()
-            buf.add(o, a, r, o2, terminated=False, psi=dict(mean=a, log_std=np.zeros(act_dim, np.float32), u=a))
+            buf.add(o, a, r, o2, terminated=False, psi=acted(a))
             buf.update_radius()
             batch = buf.sample(BATCH)
             buf.update(batch.idx, td_error=np.abs(batch.rew), psi_new=psi(BATCH))
             buf.refresh_drift(lambda obs: psi(len(obs)))
-        cases[f"pcper.py {strategy}"] = step
-    return cases
+        return step
+    buf = buffer([obs_dim], [act_dim], obs_dim, rows, strategy=strategy, seed=0)
+    obs = f(obs_dim)
+    buf.add([obs], [np.tanh(f(act_dim))], f(1), [f(obs_dim)], obs, f(obs_dim), np.zeros(rows, bool), [fill])
+
+    def step():
+        o, a, r, o2 = row()
+        o, a, o2 = o[None], a[None], o2[None]
+        buf.add([o], [a], np.float32([[r]]), [o2], o, o2, np.zeros(1, bool), [acted(a)])
+        buf.update_radius()
+        batch = buf.sample(BATCH)
+        buf.update(batch.idx, td_error=np.abs(batch.rew).sum(axis=1), psi_new=[psi(BATCH)])
+        buf.refresh_drift(lambda agent, obs: psi(len(obs)))
+    return step
 
 
-def bench_one_agent(rows, blocks, rounds, block=32):
+def load_pcper(path):
+    """Another copy of pcper.py (say, an older checkout's) as a module of its own."""
+    spec = importlib.util.spec_from_file_location("pcper_baseline", path)
+    if spec is None or not os.path.isfile(path):
+        raise FileNotFoundError(f"no file {path}")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    if not hasattr(module, "ReplayBuffer"):
+        raise AttributeError("it has no ReplayBuffer")
+    return module
+
+
+def bench_one_agent(rows, blocks, rounds, block=32, baseline=None):
     """A training step's buffer calls per case, timed in blocks of `block` steps (a whole refresh
     period, so that refresh_drift's pass every 32nd call is counted), the cases taking turns
     `rounds` times after one untimed block each (the first pass measures the rows added at once);
-    the median block per step, and its ratio to the plain ring buffer measured in the same run."""
-    cases = one_agent_step_cases(rows)
+    the median block per step, and its ratio to the plain ring buffer measured in the same run
+    (with a baseline pcper.py module, also this pcper step's ratio to the baseline's)."""
+    cases = one_agent_step_cases(rows, baseline)
     times = {name: [] for name in cases}
     for step in cases.values():
         for _ in range(block):
@@ -240,6 +284,9 @@ def bench_one_agent(rows, blocks, rounds, block=32):
              f"Pendulum-shaped (obs 3, act 1, no state), {rounds} rounds of {blocks} blocks of {block} steps per "
              "case, the cases taking turns; the median block, per step:", "", "| buffer | per step | x plain |", "|---|---:|---:|"]
     lines += [f"| {name} | {1e6 * t:.0f} µs | {t / base:.2f} |" for name, t in med.items()]
+    if baseline is not None:
+        ratio = med["pcper.py pcper"] / med["baseline pcper.py pcper"]
+        lines += ["", f"The baseline is {baseline.__file__}; pcper.py pcper / the baseline's: {ratio:.3f}"]
     print("\n" + "\n".join(lines), flush=True)
     return lines
 
@@ -742,11 +789,22 @@ def main():
                         "only); an existing cost.md there is kept unless --overwrite")
     parser.add_argument("--overwrite", action="store_true", help="replace (or, with --only fidelity, update) the "
                         "cost.md in --out")
+    parser.add_argument("--baseline", metavar="PCPER_PY", default=None,
+                        help="with --only one-agent: also time this other copy of pcper.py (say, an older checkout's) "
+                        "as a case, and this pcper step's ratio to it")
     parser.add_argument("--only", choices=["replay", "masac", "cost", "share", "flat", "fidelity", "checkpoint",
                                            "threads", "one-agent", "eval-share"],
                         default=None,
                         help="run one section")
     args = parser.parse_args()
+    if args.baseline is not None and args.only != "one-agent":
+        parser.error("--baseline needs --only one-agent")
+    baseline = None
+    if args.baseline is not None:
+        try:
+            baseline = load_pcper(args.baseline)
+        except Exception as e:  # a missing file, or one that is not a pcper.py
+            parser.error(f"--baseline {args.baseline} does not load as a pcper.py ({type(e).__name__}: {e})")
     out = args.out
     writes = args.only in (None, "cost", "fidelity")
     if out and writes and os.path.exists(os.path.join(out, "cost.md")) and not args.overwrite:
@@ -772,7 +830,8 @@ def main():
     if args.only == "eval-share":  # read from runs, nothing timed
         bench_eval_share("results/spread_confirm/runs", "results/eval_noise/runs")
     if args.only in (None, "one-agent"):
-        bench_one_agent(*((2_000, 2, 2) if args.quick else (100_000, 12, 7)))
+        bench_one_agent(*((2_000, 2, 2) if args.quick else (100_000, 12, 7)),
+                        baseline=baseline)
     if args.only in (None, "threads"):
         bench_threads(*((2_000, 20, 2, 64) if args.quick else (10_000, 300, 15, 256)))
     if args.only in (None, "checkpoint"):
