@@ -799,8 +799,10 @@ class ReplayBuffer:
         row = _pack_add(self, dict(obs=obs, act=act, rew=rew, next_obs=next_obs, state=state,
                                    next_state=next_state, terminated=terminated, psi=psi))
         n, start = len(row), self.ptr
-        rows = (start + np.arange(n)) % self.capacity
-        at = slice(start, start + n) if start + n <= self.capacity else rows  # a slice writes faster
+        if start + n <= self.capacity:
+            rows, at = np.arange(start, start + n), slice(start, start + n)  # a slice writes faster
+        else:
+            rows = at = (start + np.arange(n)) % self.capacity
         self.record[at] = row
         if self.far is not None:
             self._far_count -= self.far[at].sum(axis=0)
@@ -919,10 +921,8 @@ class ReplayBuffer:
             aged = (aged_rows(self.ptr, self.size, self.capacity, self._added_since_pass) if self.age_refresh
                     else np.zeros(0, np.int64))
             self._added_since_pass = 0
-            sweep = np.arange(self.size)
-            if self.refresh_rows != "all":
-                m = max(0, self.refresh_rows * self.refresh_every - len(aged))
-                sweep, self._refresh_cursor = round_robin_rows(self._refresh_cursor, m, self.size)
+            m = self.size if self.refresh_rows == "all" else max(0, self.refresh_rows * self.refresh_every - len(aged))
+            sweep, self._refresh_cursor = round_robin_rows(self._refresh_cursor, m, self.size)
             rows = np.concatenate([aged, sweep])
             if not len(rows):
                 return
