@@ -23,6 +23,7 @@ Four parts:
 
 import argparse
 import importlib.util
+import itertools
 import math
 import os
 import time
@@ -36,6 +37,7 @@ import training
 from masac import MASAC
 from matd3 import MATD3
 from oracles import PerAgentMASAC, random_rows
+import pcper
 from pcper import STRATEGIES, ReplayBuffer
 
 AGENTS, OBS, ACT, STATE, BATCH = 3, 18, 5, 54, 128
@@ -204,27 +206,40 @@ def one_agent_step_cases(rows, baseline=None, obs_dim=3, act_dim=1):
     cases = {"plain NumPy ring": plain_step}
     for strategy in ("uniform", "per", "pcper"):
         cases[f"pcper.py {strategy}"] = one_agent_step(ReplayBuffer, strategy, rows, row, rng, obs_dim, act_dim)
+    cases["pcper.py pcper, its core calls alone"] = one_agent_core_step(rows, rng, obs_dim, act_dim)
     if baseline is not None:
-        cases["baseline pcper.py pcper"] = one_agent_step(baseline.ReplayBuffer, "pcper", rows, row, rng,
-                                                                      obs_dim, act_dim)
+        cases["baseline pcper.py pcper"] = one_agent_step(baseline.ReplayBuffer, "pcper", rows, row, rng, obs_dim,
+                                                          act_dim)
     return cases
 
 
-def one_agent_step(buffer, strategy, rows, row, rng, obs_dim, act_dim):
-    """A step() for a buffer of class `buffer` holding `rows` random rows, new rows from row(). A
-    pcper.py without the one-agent form (sizes as ints) is used as one agent was before it: one-element
-    lists, a reward of shape (1, 1), and the observation stored again as the state."""
+def one_agent_buffer(buffer, strategy, rows, rng, obs_dim, act_dim):
+    """A buffer of class `buffer` holding `rows` random rows, and whether it took one agent's sizes as
+    ints. A pcper.py without that form is used as one agent was before it: one-element lists, a
+    reward of shape (1, 1), and the observation stored again as the state."""
     f = lambda *shape: rng.standard_normal((rows, *shape)).astype(np.float32)
     fill = dict(mean=f(act_dim), log_std=f(act_dim) * 0.1 - 1, u=f(act_dim))
-    psi = lambda m: dict(mean=np.zeros((m, act_dim), np.float32), log_std=np.full((m, act_dim), -0.5, np.float32))
-    acted = lambda a: dict(mean=a, log_std=np.zeros_like(a), u=a)
     try:
         buf = buffer(obs_dim, act_dim, None, rows, strategy=strategy, seed=0)
     except TypeError:  # sizes must be lists there
-        buf = None
-    if buf is not None:
-        buf.add(f(obs_dim), np.tanh(f(act_dim)), f(), f(obs_dim), terminated=np.zeros(rows, bool), psi=fill)
+        buf = buffer([obs_dim], [act_dim], obs_dim, rows, strategy=strategy, seed=0)
+        obs = f(obs_dim)
+        buf.add([obs], [np.tanh(f(act_dim))], f(1), [f(obs_dim)], obs, f(obs_dim), np.zeros(rows, bool), [fill])
+        return buf, False
+    buf.add(f(obs_dim), np.tanh(f(act_dim)), f(), f(obs_dim), terminated=np.zeros(rows, bool), psi=fill)
+    return buf, True
 
+
+def _fresh_psi(m, act_dim):
+    return dict(mean=np.zeros((m, act_dim), np.float32), log_std=np.full((m, act_dim), -0.5, np.float32))
+
+
+def one_agent_step(buffer, strategy, rows, row, rng, obs_dim, act_dim):
+    """A step() for a one_agent_buffer, new rows from row()."""
+    buf, ints = one_agent_buffer(buffer, strategy, rows, rng, obs_dim, act_dim)
+    psi = lambda m: _fresh_psi(m, act_dim)
+    acted = lambda a: dict(mean=a, log_std=np.zeros_like(a), u=a)
+    if ints:
         def step():
             o, a, r, o2 = row()
             buf.add(o, a, r, o2, terminated=False, psi=acted(a))
@@ -233,9 +248,6 @@ def one_agent_step(buffer, strategy, rows, row, rng, obs_dim, act_dim):
             buf.update(batch.idx, td_error=np.abs(batch.rew), psi_new=psi(BATCH))
             buf.refresh_drift(lambda obs: psi(len(obs)))
         return step
-    buf = buffer([obs_dim], [act_dim], obs_dim, rows, strategy=strategy, seed=0)
-    obs = f(obs_dim)
-    buf.add([obs], [np.tanh(f(act_dim))], f(1), [f(obs_dim)], obs, f(obs_dim), np.zeros(rows, bool), [fill])
 
     def step():
         o, a, r, o2 = row()
@@ -245,6 +257,35 @@ def one_agent_step(buffer, strategy, rows, row, rng, obs_dim, act_dim):
         batch = buf.sample(BATCH)
         buf.update(batch.idx, td_error=np.abs(batch.rew).sum(axis=1), psi_new=[psi(BATCH)])
         buf.refresh_drift(lambda agent, obs: psi(len(obs)))
+    return step
+
+
+def one_agent_core_step(rows, rng, obs_dim, act_dim, refresh=1024, every=32):
+    """A step() of only the calls PC-PER's algorithm needs, on a pcper buffer's own arrays: one row
+    written with its sums; the median over the controller's subset; the draw and the batch's gather;
+    for the distinct rows drawn (and every `every` steps `refresh` more) the KL and their new bucket
+    and priority sums. No input checks, batch views, statistics or controller bookkeeping: the whole
+    step cannot cost less than this."""
+    buf, _ = one_agent_buffer(ReplayBuffer, "pcper", rows, rng, obs_dim, act_dim)
+    steps = itertools.count(1)
+
+    def measured(rows):  # the KL against a fresh snapshot, then the rows' buckets and priorities
+        drift = pcper._drift_side_by_side(buf.record[rows, buf._psi_columns], buf._psi_in_columns,
+                                          _fresh_psi(len(rows), act_dim), "gaussian", buf._act_starts)
+        buf.drift[rows] = drift
+        buf.index.set(rows, pcper.td_priority(drift, buf.alpha, buf.eps))
+
+    def step():
+        r = buf.ptr
+        buf.record[r], buf.drift[r] = 0.5, 0.0
+        buf.index.set_one(r, 1.0)
+        buf.ptr = (r + 1) % rows
+        pcper.median_drift(buf.drift, buf.median_rows, buf.rng, buf.measured.flags)
+        idx = buf.index.sample(buf.rung, rows, BATCH, buf.rng)
+        buf.record.take(idx, axis=0)
+        measured(pcper._last_draws(idx, buf._slot)[0])
+        if next(steps) % every == 0:
+            measured((buf.ptr + np.arange(refresh) * 97) % rows)
     return step
 
 
@@ -285,8 +326,10 @@ def bench_one_agent(rows, blocks, rounds, block=32, baseline=None):
              "case, the cases taking turns; the median block, per step:", "", "| buffer | per step | x plain |", "|---|---:|---:|"]
     lines += [f"| {name} | {1e6 * t:.0f} µs | {t / base:.2f} |" for name, t in med.items()]
     if baseline is not None:
-        ratio = med["pcper.py pcper"] / med["baseline pcper.py pcper"]
-        lines += ["", f"The baseline is {baseline.__file__}; pcper.py pcper / the baseline's: {ratio:.3f}"]
+        old = med["baseline pcper.py pcper"]
+        lines += ["", f"The baseline is {baseline.__file__}; pcper.py pcper / the baseline's: "
+                  f"{med['pcper.py pcper'] / old:.3f}; its core calls alone / the baseline's: "
+                  f"{med['pcper.py pcper, its core calls alone'] / old:.3f}"]
     print("\n" + "\n".join(lines), flush=True)
     return lines
 

@@ -15,6 +15,8 @@ def test_one_agent_bench_times_a_baseline_pcper_beside_this_one():
     assert out.returncode == 0, out.stderr
     assert "| baseline pcper.py pcper |" in out.stdout
     assert "The baseline is " in out.stdout and "pcper.py pcper / the baseline's: " in out.stdout
+    assert "| pcper.py pcper, its core calls alone |" in out.stdout
+    assert "core calls alone / the baseline's: " in out.stdout
 
 
 def test_a_baseline_that_is_not_a_pcper_py_is_one_line_and_status_2(tmp_path):
