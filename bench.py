@@ -269,11 +269,11 @@ def one_agent_core_step(rows, rng, obs_dim, act_dim, refresh=1024, every=32):
     buf, _ = one_agent_buffer(ReplayBuffer, "pcper", rows, rng, obs_dim, act_dim)
     steps = itertools.count(1)
 
-    def measured(rows):  # the KL against a fresh snapshot, then the rows' buckets and priorities
-        drift = pcper._drift_side_by_side(buf.record[rows, buf._psi_columns], buf._psi_in_columns,
-                                          _fresh_psi(len(rows), act_dim), "gaussian", buf._act_starts)
-        buf.drift[rows] = drift
-        buf.index.set(rows, pcper.td_priority(drift, buf.alpha, buf.eps))
+    def remeasure(which):  # the KL against a fresh snapshot, then the rows' buckets and priorities
+        drift = pcper._drift_side_by_side(buf.record[which, buf._psi_columns], buf._psi_in_columns,
+                                          _fresh_psi(len(which), act_dim), "gaussian", buf._act_starts)
+        buf.drift[which] = drift
+        buf.index.set(which, pcper.td_priority(drift, buf.alpha, buf.eps))
 
     def step():
         r = buf.ptr
@@ -283,9 +283,9 @@ def one_agent_core_step(rows, rng, obs_dim, act_dim, refresh=1024, every=32):
         pcper.median_drift(buf.drift, buf.median_rows, buf.rng, buf.measured.flags)
         idx = buf.index.sample(buf.rung, rows, BATCH, buf.rng)
         buf.record.take(idx, axis=0)
-        measured(pcper._last_draws(idx, buf._slot)[0])
+        remeasure(pcper._last_draws(idx, buf._slot)[0])
         if next(steps) % every == 0:
-            measured((buf.ptr + np.arange(refresh) * 97) % rows)
+            remeasure((buf.ptr + np.arange(refresh) * 97) % rows)
     return step
 
 
@@ -873,8 +873,7 @@ def main():
     if args.only == "eval-share":  # read from runs, nothing timed
         bench_eval_share("results/spread_confirm/runs", "results/eval_noise/runs")
     if args.only in (None, "one-agent"):
-        bench_one_agent(*((2_000, 2, 2) if args.quick else (100_000, 12, 7)),
-                        baseline=baseline)
+        bench_one_agent(*((2_000, 2, 2) if args.quick else (100_000, 12, 7)), baseline=baseline)
     if args.only in (None, "threads"):
         bench_threads(*((2_000, 20, 2, 64) if args.quick else (10_000, 300, 15, 256)))
     if args.only in (None, "checkpoint"):
