@@ -8,6 +8,9 @@
 are rescaled from [-1, 1] to each task's box. `rew` is (N,) float32. `terminated` is true only when
 the episode ended by the task's own termination (a fall, an unhealthy hopper), `truncated` when it hit
 the time limit; on truncation `obs` and `state` are the real final ones, never a reset.
+
+On Simple Spread, `coordination(*env.layout())` measures one step as MADDPG's cooperative navigation
+does: how far each landmark is from its nearest agent, agents in contact, landmarks occupied.
 """
 
 import numpy as np
@@ -117,6 +120,28 @@ class TaskEnv:
         over = not self.env.agents  # every agent has left: the episode is over
         terminated = over and any(term.values())  # a real terminal state wins over the time limit
         return obs, state, rew, terminated, over and not terminated
+
+
+    def layout(self):
+        """Simple Spread's world now: agent positions (N, 2), landmark positions (L, 2), and their
+        radii (N,), (L,). Other tasks have none: ValueError."""
+        if self.name != "spread":
+            raise ValueError(f"only spread has landmarks to cover; this env is {self.name!r}")
+        world = self.env.unwrapped.world
+        return (np.array([a.state.p_pos for a in world.agents]), np.array([m.state.p_pos for m in world.landmarks]),
+                np.array([a.size for a in world.agents]), np.array([m.size for m in world.landmarks]))
+
+
+def coordination(agent_pos, landmark_pos, agent_size, landmark_size):
+    """Cooperative navigation at one step: agent_pos (N, 2), landmark_pos (L, 2), radii (N,), (L,) ->
+    (the mean over landmarks of the distance to the nearest agent, the agent pairs in contact, the
+    landmarks occupied). Two discs touch when their centres are closer than the sum of their radii,
+    the task's own collision test; a landmark is occupied by an agent that touches it."""
+    to_landmark = np.linalg.norm(landmark_pos[:, None] - agent_pos[None], axis=-1)  # (L, N)
+    occupied = (to_landmark < landmark_size[:, None] + agent_size[None]).any(axis=1)
+    apart = np.linalg.norm(agent_pos[:, None] - agent_pos[None], axis=-1)  # (N, N)
+    contact = np.triu(apart < agent_size[:, None] + agent_size[None], k=1)
+    return float(to_landmark.min(axis=1).mean()), int(contact.sum()), int(occupied.sum())
 
 
 def make_env(name, seed=None, **options):

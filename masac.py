@@ -49,10 +49,12 @@ class StackedMLP(nn.Module):
     """n independent MLPs with the same layer sizes, evaluated in one batched matmul per layer.
 
     sizes: [in, hidden..., out]; in_dims: each network's real input size (<= in; the rest is zero
-    padding, whose weights stay zero). Input (n, B, in) -> output (n, B, out).
+    padding, whose weights stay zero). layer_norm: each hidden layer's pre-activations normalised
+    over its units, with a gain and bias per network (LayerNorm before the ReLU). Input (n, B, in)
+    -> output (n, B, out).
     """
 
-    def __init__(self, n, sizes, in_dims):
+    def __init__(self, n, sizes, in_dims, layer_norm=False):
         super().__init__()
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
@@ -64,12 +66,17 @@ class StackedMLP(nn.Module):
                 w[k, :real_in].uniform_(-bound, bound)
             self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(torch.zeros(n, 1, fan_out)))
+        hidden = sizes[1:-1] if layer_norm else []
+        self.norm_gains = nn.ParameterList([nn.Parameter(torch.ones(n, 1, h)) for h in hidden])
+        self.norm_biases = nn.ParameterList([nn.Parameter(torch.zeros(n, 1, h)) for h in hidden])
 
     def forward(self, x):
         """x: (n, B, in), or (1, B, in) to give every network the same input."""
         for layer, (w, b) in enumerate(zip(self.weights, self.biases)):
             x = torch.baddbmm(b, x.expand(w.shape[0], -1, -1), w)  # bias added inside the matmul
             if layer < len(self.weights) - 1:
+                if len(self.norm_gains):
+                    x = F.layer_norm(x, x.shape[-1:]) * self.norm_gains[layer] + self.norm_biases[layer]
                 x = x.relu_()  # in place: baddbmm's backward needs its inputs, not its output
         return x
 
@@ -170,8 +177,14 @@ class MASAC(nn.Module):
 
     def __init__(self, obs_dims, act_dims, state_dim, hidden=256, lr=1e-3, gamma=0.99, tau=0.005,
                  alpha0=1.0, autotune=True, device="cpu", correction="none", is_clip=None, is_normalize=True,
-                 refer_c=4.0, refer_a=5e-7, refer_d=0.1, refer_eta=1e-4, refer_beta0=0.3):
-        """correction: the loss side of the replay strategy: "none", "is" (multi-agent importance
+                 refer_c=4.0, refer_a=5e-7, refer_d=0.1, refer_eta=1e-4, refer_beta0=0.3, actor_lr=None,
+                 critic_layernorm=False, shared_actor=False):
+        """actor_lr: the actors' Adam learning rate (default lr, which the critics and alpha use);
+        critic_layernorm: LayerNorm before each hidden ReLU of the critics; shared_actor: one actor
+        whose parameters every agent uses (parameter sharing; the agents' observation and action
+        sizes must agree).
+
+        correction: the loss side of the replay strategy: "none", "is" (multi-agent importance
         sampling: critic i weighted by the other agents' likelihood ratios, clipped in log space
         to [-7, 7], truncated at is_clip if given, self-normalised over the batch unless
         is_normalize is False) or "refer" (multi-agent ReF-ER with the constants C, A, D, eta and
@@ -185,10 +198,15 @@ class MASAC(nn.Module):
         self.n, self.gamma, self.tau, self.autotune = len(obs_dims), gamma, tau, autotune
         self.device = torch.device(device)
         n, o_max, a_max = self.n, max(obs_dims), max(act_dims)
-        self.actor = StackedMLP(n, [o_max, hidden, hidden, 2 * a_max], obs_dims)
+        self.shared_actor = shared_actor
+        if shared_actor and (len(set(obs_dims)) > 1 or len(set(act_dims)) > 1):
+            raise ValueError(f"shared_actor needs agents of one observation and action size; got "
+                             f"observations {list(obs_dims)} and actions {list(act_dims)}")
+        self.actor = StackedMLP(1 if shared_actor else n, [o_max, hidden, hidden, 2 * a_max], obs_dims)
         critic_in = state_dim + sum(act_dims)
         # critics stacked as [agent 0..N-1 twin 1, agent 0..N-1 twin 2]
-        self.critic = StackedMLP(2 * n, [critic_in, hidden, hidden, 1], [critic_in] * (2 * n))
+        self.critic = StackedMLP(2 * n, [critic_in, hidden, hidden, 1], [critic_in] * (2 * n),
+                                 layer_norm=critic_layernorm)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.full((n,), math.log(alpha0)))
         register_agent_layout(self, act_dims)
@@ -198,7 +216,8 @@ class MASAC(nn.Module):
         self.to(self.device)
         # fused: one kernel per step for all of a network's tensors (foreach Adam spends a fifth of
         # the update in elementwise passes here)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=lr, fused=True)
+        actor_lr = lr if actor_lr is None else actor_lr
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=actor_lr, fused=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=lr, fused=True)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=lr, fused=True)
 
@@ -206,7 +225,11 @@ class MASAC(nn.Module):
 
     def policy(self, obs):
         """obs (n, B, o_max) -> mean, log_std (n, B, a_max) of the pre-tanh Gaussian."""
-        mean, log_std = self.actor(obs).chunk(2, dim=-1)
+        if self.shared_actor:  # every agent's rows through the one network, as one batch
+            out = self.actor(obs.reshape(1, -1, obs.shape[-1])).view(*obs.shape[:2], -1)
+        else:
+            out = self.actor(obs)
+        mean, log_std = out.chunk(2, dim=-1)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def sample(self, mean, log_std):

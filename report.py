@@ -41,6 +41,8 @@ CONTROLS = ("uniform", "per")  # what every windowed configuration is compared w
 BINDING = 0.6  # a window that holds less of the buffer binds; tradeoff.png needs one that does on average
 FINAL_FRACTION = 0.1  # the final return: the evaluations in the last 10 % of a run's steps
 RANDOM_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "random")
+# Simple Spread's scripted references (python run.py random --policy ...): <env>_<policy>.json
+REFERENCE_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "reference")
 
 
 # --- runs --------------------------------------------------------------------------------------
@@ -94,7 +96,21 @@ def label(config):
         name += f" {controller}"
     if STRATEGIES[config["replay"]]["windowed"] and not config.get("age_refresh", True):
         name += " round-robin refresh"
-    return name
+    return name + learner_label(config)
+
+
+# the learner's settings at the paper's values; a run that changes one carries it in its name
+PAPER_LEARNER = dict(gamma=0.99, lr=1e-3, actor_lr=None, batch_size=128, hidden=256, tau=0.005, alpha0=1.0,
+                     autotune=True, critic_layernorm=False, shared_actor=False)
+
+
+def learner_label(config):
+    """The learner settings in which a run departs from the paper's, as a suffix of its name."""
+    changed = {k: config[k] for k, v in PAPER_LEARNER.items() if k in config and config[k] != v}
+    words = {"critic_layernorm": "critic LayerNorm", "shared_actor": "shared actor", "autotune": "fixed" if "alpha0" in changed else "alpha fixed",
+             "batch_size": f"batch={changed.get('batch_size')}", "alpha0": f"alpha={changed.get('alpha0'):g}"
+             if "alpha0" in changed else ""}
+    return "".join(f" {words.get(k) or f'{k}={v:g}'}" for k, v in changed.items())
 
 
 # tab10's last four, then tab20b's: no configuration beyond the six strategies takes one of theirs
@@ -130,19 +146,21 @@ def window_means(run):
             float(np.mean(fractions < BINDING)))
 
 
-def evaluations(run, aggregation):
-    """The run's evaluations: steps (k,) and returns (k,), one per distinct eval_step."""
-    seen = {}
+def evaluations(run, aggregation, column=None):
+    """The run's evaluations: steps (k,) and returns (k,), one per distinct eval_step; or another of
+    the evaluation's columns (eval_occupied, ...), where logged."""
+    seen, column = {}, column or f"eval_return_{aggregation}"
     for r in run["rows"]:
-        if r["eval_step"]:
-            seen[int(r["eval_step"])] = float(r[f"eval_return_{aggregation}"])
+        if r["eval_step"] and r.get(column):
+            seen[int(r["eval_step"])] = float(r[column])
     steps = sorted(seen)
     return np.array(steps), np.array([seen[s] for s in steps])
 
 
-def final_return(run, aggregation, fraction=FINAL_FRACTION):
-    """The mean of the run's evaluations in the last `fraction` of its steps (at least the last one)."""
-    steps, returns = evaluations(run, aggregation)
+def final_return(run, aggregation, fraction=FINAL_FRACTION, column=None):
+    """The mean of the run's evaluations in the last `fraction` of its steps (at least the last one);
+    nan without any."""
+    steps, returns = evaluations(run, aggregation, column)
     if not len(steps):
         return float("nan")
     late = steps >= (1 - fraction) * run["reached"]
@@ -171,7 +189,8 @@ def cells(runs, fraction=FINAL_FRACTION):
         aggregation = AGGREGATION[run["env"]]
         cell[run["seed"]] = dict(final=final_return(run, aggregation, fraction),
                                  curve=curve_mean(run, aggregation), window=window_means(run),
-                                 age=learning_mean(run, "replay_age"), dir=run["dir"])
+                                 age=learning_mean(run, "replay_age"), dir=run["dir"],
+                                 occupied=final_return(run, aggregation, fraction, "eval_occupied"))
     return dict(sorted(table.items())), unfinished, duplicates
 
 
@@ -190,6 +209,64 @@ def random_reference(env, random_dir=RANDOM_DIR):
         return json.load(f)
 
 
+def scripted_references(env, reference_dir=None):
+    """Simple Spread's scripted references measured on the evaluation episodes (reference_dir, by
+    default REFERENCE_DIR: <env>_<policy>.json, from python run.py random --policy ...): {policy:
+    its JSON}, those present."""
+    found, reference_dir = {}, reference_dir or REFERENCE_DIR
+    for policy in ("nearest", "assignment"):
+        path = os.path.join(reference_dir, f"{env}_{policy}.json")
+        if os.path.isfile(path):
+            with open(path) as f:
+                found[policy] = json.load(f)
+    return found
+
+
+REFERENCE_STYLE = {"nearest": ("each agent to its nearest landmark", ":"),
+                   "assignment": ("agents matched to landmarks", "-.")}
+
+
+def draw_references(ax, env, random=None, reference_dir=None):
+    """Random play and Simple Spread's scripted references as labelled horizontal lines."""
+    aggregation = AGGREGATION[env]
+    if random is not None:
+        ax.axhline(random["return"][aggregation]["mean"], color="grey", linestyle="--", linewidth=1,
+                   label=f"random play ({random['return'][aggregation]['mean']:.1f})")
+    for policy, ref in scripted_references(env, reference_dir).items():
+        text, style = REFERENCE_STYLE[policy]
+        value = ref["return"][aggregation]["mean"]
+        ax.axhline(value, color="black", linestyle=style, linewidth=1, label=f"scripted: {text} ({value:.1f})")
+
+
+def reference_lines(table, random_dir=RANDOM_DIR, reference_dir=None):
+    """Where each Simple Spread cell's mean final return lies among random play and the scripted
+    references, for the cells of `table` whose task has them."""
+    lines = []
+    for (env, budget), by_replay in table.items():
+        refs = {p: r["return"][AGGREGATION[env]]["mean"] for p, r in scripted_references(env, reference_dir).items()}
+        random = random_reference(env, random_dir)
+        if not refs:
+            continue
+        if random is not None:
+            refs = {"random": random["return"][AGGREGATION[env]]["mean"], **refs}
+        order = sorted(refs, key=refs.get)
+
+        def where(v):
+            below = [p for p in order if refs[p] <= v]
+            above = [p for p in order if refs[p] > v]
+            if not below:
+                return f"below {above[0]}"
+            return f"above {below[-1]}" if not above else f"between {below[-1]} and {above[0]}"
+        lines.append(f"- {env}, {budget} steps: " + "; ".join(
+            f"{s} {finals(c).mean():.2f}, {where(finals(c).mean())}" for s, c in by_replay.items()))
+    if not lines:
+        return []
+    refs = "; ".join(f"{p} {r['return']['mean']['mean']:.2f} ± {r['return']['mean']['se']:.2f} ({r['episodes']} "
+                     "episodes)" for p, r in scripted_references("spread", reference_dir).items())
+    return ["", f"Simple Spread's scripted references on the evaluation episodes (mean ± s.e. per agent; "
+            f"references.py): {refs}. Each cell's mean final return among them and random play:", ""] + lines
+
+
 def cell_text(cell, env, s):
     v = finals(cell)
     text = f"{v.mean():.2f} ± {v.std(ddof=1):.2f} (n={len(v)})" if len(v) > 1 else f"{v[0]:.2f} (n=1)"
@@ -204,6 +281,9 @@ def cell_text(cell, env, s):
     if not np.isnan(window).all():
         text += (f"<br>window {np.nanmean(window[:, 0]):.2f} (below {BINDING:g} in {100 * np.nanmean(window[:, 2]):.0f} % "
                  f"of rows), violation {np.nanmean(window[:, 1]):.3f}")
+    occupied = np.array([x["occupied"] for x in cell.values()])
+    if not np.isnan(occupied).all():
+        text += f"<br>landmarks occupied {np.nanmean(occupied):.2f}"
     age = np.array([x["age"] for x in cell.values()])
     if not np.isnan(age).all():
         text += f"<br>replay age {np.nanmean(age):.0f}"
@@ -230,7 +310,9 @@ def table_markdown(runs, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
              "(see the README's Departures). 'paper' is Table I at the paper's budget (300k or 400k steps). "
              "'window': for pc and pcper, over learning rows, the mean window fraction, the share of rows "
              f"whose window held less than {BINDING:g} of the buffer, and the mean window_violation. 'replay age': "
-             "the mean age in steps of the replayed rows over learning rows, mean over seeds.", "",
+             "the mean age in steps of the replayed rows over learning rows, mean over seeds. 'landmarks occupied' "
+             "(spread, where logged): at the last step of an evaluation episode, as the final return takes "
+             "evaluations, mean over seeds.", "",
              "| task | steps | agents | " + " | ".join(strategies) + " | random play |",
              "|---|---|---|" + "---|" * (len(strategies) + 1)]
     for (env, budget), by_replay in table.items():
@@ -239,6 +321,7 @@ def table_markdown(runs, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
         ref = (f"{random['return'][AGGREGATION[env]]['mean']:.2f} ± {random['return'][AGGREGATION[env]]['std']:.2f}"
                f" ({random['episodes']} episodes)") if random else "not measured"
         lines.append(f"| {env} | {budget} | {AGGREGATION[env]} | " + " | ".join(cells_) + f" | {ref} |")
+    lines += reference_lines(table, random_dir)
     lines += ["", "PC-PER against each baseline (uniform, IS, ReF-ER), per task and budget: the difference "
               "of mean final returns with Welch's t interval at the Holm-corrected level (Holm across the "
               "baselines), Welch's p-value and its Holm-adjusted value, and the probability that a pcper "
@@ -328,7 +411,8 @@ def paper_value(env, strategy):
 
 def plot_curves(runs, env, strategies, path, title, random=None):
     """Evaluation return against steps: the mean over seeds with markers at the evaluations and a
-    ±1 std band (sample std, as in the tables), one colour per configuration; random play dashed; the
+    ±1 std band (sample std, as in the tables), one colour per configuration; random play and Simple
+    Spread's scripted references as labelled lines; the
     paper's Table I, at its own budget, in a note beside the axes, so it neither sits at this budget's
     x nor stretches the y-axis."""
     import matplotlib
@@ -348,9 +432,7 @@ def plot_curves(runs, env, strategies, path, title, random=None):
         color = colour(s, {r["replay"] for r in runs})  # a configuration keeps its colour in every figure
         ax.plot(steps, mean, marker="o", markersize=3, label=f"{shown(s)} (n={len(curves)})", color=color)
         ax.fill_between(steps, mean - std, mean + std, alpha=0.2, color=color)
-    if random is not None:
-        ax.axhline(random["return"][aggregation]["mean"], color="grey", linestyle="--", linewidth=1,
-                   label="random play")
+    draw_references(ax, env, random)
     paper = [(s, paper_value(env, s)) for s in strategies if paper_value(env, s) is not None]
     if paper:
         note = "\n".join([f"paper, {PAPER_BUDGET[env] // 1000}k steps:"] + [f"{shown(s)} {v:g}" for s, v in paper])
@@ -667,9 +749,14 @@ def confirm_main(argv):
 def budget_return(run, aggregation, budget, fraction=FINAL_FRACTION):
     """The final return the run would have had with `budget` steps: the mean of its evaluations in
     [(1 - fraction) budget, budget], as final_return takes them; nan if it has none there."""
-    steps, returns = evaluations(run, aggregation)
+    return budget_mean(*evaluations(run, aggregation), budget, fraction)
+
+
+def budget_mean(steps, values, budget, fraction=FINAL_FRACTION):
+    """steps, values (k,) of one run's evaluations -> their mean over [(1 - fraction) budget, budget]
+    (nan if none lies there)."""
     late = (steps >= (1 - fraction) * budget) & (steps <= budget)
-    return float(returns[late].mean()) if late.any() else float("nan")
+    return float(values[late].mean()) if late.any() else float("nan")
 
 
 def mean_curve(runs, aggregation):
@@ -738,12 +825,28 @@ def plot_long(runs, names, path, window):
         ax.plot(steps[window - 1:], smooth, color=color, linewidth=2.2, label=f"{shown(name)} (n={len(rs)})")
     ax.set_xlabel("environment steps")
     ax.set_ylabel(f"evaluation return ({aggregation} over agents)")
+    draw_references(ax, env, random_reference(env))
     ax.set_title(f"{env}: mean over seeds (thin), running mean of {window} evaluations (thick), seeds (faint)")
     ax.legend(fontsize=8, loc="lower right")
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def budgets_and_out(p, a):
+    """--budgets as ascending positive steps, and --out a .md file that is new or may be overwritten."""
+    try:
+        budgets = [int(b) for b in a.budgets.split(",")]
+    except ValueError:
+        p.error(f"--budgets must be comma-separated whole steps; got {a.budgets!r}")
+    if not budgets or min(budgets) <= 0 or budgets != sorted(set(budgets)):
+        p.error(f"--budgets must be positive and ascending; got {a.budgets!r}")
+    if not a.out.endswith(".md"):
+        p.error(f"--out must name a .md file; got {a.out}")
+    if os.path.exists(a.out) and not a.overwrite:
+        p.error(f"--out {a.out} exists already: give another, or --overwrite")
+    return budgets
 
 
 def long_main(argv):
@@ -758,20 +861,11 @@ def long_main(argv):
                    "beside it as FILE.png")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     a = p.parse_args(argv)
-    try:
-        budgets = [int(b) for b in a.budgets.split(",")]
-    except ValueError:
-        p.error(f"--budgets must be comma-separated whole steps; got {a.budgets!r}")
-    if not budgets or min(budgets) <= 0 or budgets != sorted(set(budgets)):
-        p.error(f"--budgets must be positive and ascending; got {a.budgets!r}")
+    budgets = budgets_and_out(p, a)
     if a.window < 1 or not a.rise >= 0:
         p.error(f"--window must be >= 1 and --rise >= 0; got {a.window} and {a.rise}")
     if not os.path.isdir(a.runs_dir):
         p.error(f"{a.runs_dir}: not a folder")
-    if not a.out.endswith(".md"):
-        p.error(f"--out must name a .md file; got {a.out}")
-    if os.path.exists(a.out) and not a.overwrite:
-        p.error(f"--out {a.out} exists already: give another, or --overwrite")
     runs = [r for r in load_runs(a.runs_dir) if not r["damaged"] and r["reached"] >= r["steps"]]
     if runs and max(budgets) > min(r["steps"] for r in runs):
         p.error(f"--budgets {max(budgets)} is beyond the {min(r['steps'] for r in runs)} steps some finished run has")
@@ -785,8 +879,203 @@ def long_main(argv):
     return a.out
 
 
+# --- configurations from several studies, and a peer's runs: python run.py report curves ------------
+
+def peer_curves(peer_dir):
+    """A peer's runs (peers/benchmarl_spread.py's OUT: seed<k>/evaluations.csv, frames and the mean
+    return per agent): [(steps, returns)], one per seed, by seed."""
+    curves = []
+    for name in sorted(os.listdir(peer_dir)):
+        path = os.path.join(peer_dir, name, "evaluations.csv")
+        if name.startswith("seed") and os.path.isfile(path):
+            with open(path, newline="") as f:
+                rows = list(csv.DictReader(f))
+            curves.append((np.array([int(r["frames"]) for r in rows]),
+                           np.array([float(r["eval_return_mean"]) for r in rows])))
+    return curves
+
+
+def curves_markdown(arms, occupied, budgets, env):
+    """arms: {name: [(steps, returns)] one per seed}; occupied: {name: the same of eval_occupied, where
+    logged}. Each arm's return at each budget (each seed's mean evaluation in [0.9 B, B]) as mean ±
+    std over seeds, and its landmarks occupied at the last budget; descriptive."""
+    lines = [f"{env}, {AGGREGATION[env]} return over agents. Return at a budget B: each seed's mean evaluation in "
+             f"[{1 - FINAL_FRACTION:g} B, B], mean ± std over seeds (a seed without an evaluation there is left out). "
+             f"Landmarks occupied: the same mean of the evaluations' eval_occupied at {budgets[-1] // 1000}k, "
+             "where logged. Descriptive: a few seeds describe, they test nothing.", "",
+             "| configuration | seeds | " + " | ".join(f"return at {b // 1000}k" for b in budgets)
+             + f" | occupied at {budgets[-1] // 1000}k |", "|---|---:|" + "---:|" * (len(budgets) + 1)]
+
+    def cell(values):
+        v = np.array([x for x in values if x == x])
+        if not len(v):
+            return "–"
+        return f"{v.mean():.2f} ± {v.std(ddof=1):.2f}" if len(v) > 1 else f"{v[0]:.2f} (n=1)"
+    for name, curves in arms.items():
+        returns = [cell([budget_mean(s, r, b) for s, r in curves]) for b in budgets]
+        occ = cell([budget_mean(s, o, budgets[-1]) for s, o in occupied.get(name, [])])
+        lines.append(f"| {name} | {len(curves)} | " + " | ".join(returns) + f" | {occ} |")
+    refs = scripted_references(env)
+    random = random_reference(env)
+    if refs or random:
+        agg = AGGREGATION[env]
+        found = ([f"random play {random['return'][agg]['mean']:.2f}"] if random else []) + [
+            f"{p} {r['return'][agg]['mean']:.2f} ({r['coordination']['occupied']['mean']:.2f} occupied)"
+            for p, r in refs.items()]
+        lines += ["", "References on the evaluation episodes: " + "; ".join(found) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def plot_arms(arms, env, path, title):
+    """Each arm's mean evaluation curve over seeds with a ±1 std band where it has several, and the
+    references."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(10, 4.8))
+    for k, (name, curves) in enumerate(arms.items()):
+        n = min(len(s) for s, _ in curves)
+        steps, values = curves[0][0][:n], np.array([r[:n] for _, r in curves])
+        mean = values.mean(0)
+        ax.plot(steps, mean, color=f"C{k}", linewidth=1.4, label=f"{name} (n={len(curves)})")
+        if len(curves) > 1:
+            std = values.std(0, ddof=1)
+            ax.fill_between(steps, mean - std, mean + std, color=f"C{k}", alpha=0.2)
+    draw_references(ax, env, random_reference(env))
+    ax.set_xlabel("environment steps (frames)")
+    ax.set_ylabel(f"evaluation return ({AGGREGATION[env]} over agents)")
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), title="band: ±1 std over seeds",
+              title_fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def curves_main(argv):
+    p = subcommand_parser("curves", "Configurations from several studies, and a peer implementation's runs, "
+                                    "side by side: their returns at several budgets and one figure (descriptive).")
+    p.add_argument("runs_dirs", nargs="+", metavar="RUNS_DIR", help="folders of finished runs")
+    p.add_argument("--configurations", required=True,
+                   help="comma-separated configurations, as the table names them (e.g. uniform,per)")
+    p.add_argument("--peer", action="append", default=[], metavar="NAME=DIR",
+                   help="a peer's runs (peers/benchmarl_spread.py's --out), shown as NAME; repeatable")
+    p.add_argument("--budgets", required=True, help="comma-separated steps, ascending")
+    p.add_argument("--title", default=None, help="the figure's title")
+    p.add_argument("--out", required=True, metavar="FILE.md", help="the table; the figure goes beside it as FILE.png")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    a = p.parse_args(argv)
+    budgets = budgets_and_out(p, a)
+    for d in a.runs_dirs:
+        if not os.path.isdir(d):
+            p.error(f"RUNS_DIR {d}: not a folder")
+    runs = [r for d in a.runs_dirs for r in load_runs(d) if not r["damaged"] and r["reached"] >= r["steps"]]
+    envs = {r["env"] for r in runs}
+    if len(envs) != 1:
+        p.error(f"RUNS_DIR: expected finished runs of one task; got {sorted(envs) or 'none'}")
+    env = envs.pop()
+    arms, occupied = {}, {}
+    for name in a.configurations.split(","):
+        rs = sorted((r for r in runs if r["replay"] == name), key=lambda r: r["seed"])
+        if not rs:
+            p.error(f"--configurations: no finished runs of {name!r} (present: {sorted({r['replay'] for r in runs})})")
+        arms[name] = [evaluations(r, AGGREGATION[env]) for r in rs]
+        occupied[name] = [c for c in (evaluations(r, AGGREGATION[env], "eval_occupied") for r in rs) if len(c[0])]
+    for text in a.peer:
+        name, _, folder = text.partition("=")
+        curves = peer_curves(folder) if name and os.path.isdir(folder) else []
+        if not curves:
+            p.error(f"--peer {text}: expected NAME=DIR, DIR holding seed<k>/evaluations.csv")
+        arms[name] = curves
+    text = curves_markdown(arms, occupied, budgets, env)
+    write_text(a.out, text)
+    plot_arms(arms, env, a.out[:-3] + ".png", a.title or f"{env}: evaluation return, mean over seeds")
+    print(text, end="")
+    return a.out
+
+
+# --- which learner settings coordinate on Simple Spread: python run.py report coordinate ----------
+
+COORDINATION_MARGIN = 1.0  # a setting coordinates if its mean final return is this much above `nearest`
+
+
+def coordinate_markdown(runs, control, margin=COORDINATION_MARGIN, reference_dir=None):
+    """The settings study's rule, applied: per configuration of finished Simple Spread runs, the mean
+    over seeds of the final return and of the landmarks occupied (both as final_return takes the
+    evaluations), and whether it coordinates: a mean final return at least `margin` above the
+    scripted `nearest` reference and more landmarks occupied than that reference occupies."""
+    nearest = scripted_references("spread", reference_dir).get("nearest")
+    if nearest is None:
+        raise ValueError(f"the rule needs the nearest reference, spread_nearest.json in "
+                         f"{reference_dir or REFERENCE_DIR} (python run.py random --env spread --policy nearest)")
+    table, unfinished, _ = cells(runs)
+    if len(table) != 1:
+        raise ValueError(f"expected finished spread runs of one budget; got {sorted(table) or 'none'}")
+    ((env, budget), by_name), = table.items()
+    if env != "spread" or control not in by_name:
+        raise ValueError(f"--control: no finished spread runs of {control!r} (present: {sorted(by_name)})")
+    ref, ref_occupied = nearest["return"]["mean"]["mean"], nearest["coordination"]["occupied"]["mean"]
+    lines = [f"Simple Spread, {budget} steps. Final return: each seed's mean evaluation in the last "
+             f"{100 * FINAL_FRACTION:g} % of its steps (mean over agents); occupied: the same mean of the "
+             "landmarks occupied at an evaluation episode's last step. A configuration coordinates if its mean "
+             f"final return over seeds is at least {margin:g} above the nearest-landmark reference "
+             f"({ref:.2f}, so {ref + margin:.2f}) and its mean occupied count is above that reference's "
+             f"({ref_occupied:.2f}).", "",
+             "| configuration | seeds | final return | occupied | minus control | coordinates |",
+             "|---|---|---:|---:|---:|---|"]
+    base = finals(by_name[control]).mean()
+    order = [control] + sorted(n for n in by_name if n != control)
+    for name in order:
+        v = finals(by_name[name])
+        occupied = np.array([x["occupied"] for x in by_name[name].values()])
+        yes = v.mean() >= ref + margin and np.nanmean(occupied) > ref_occupied
+        seeds = ", ".join(str(k) for k in sorted(by_name[name]))
+        spread_ = f" ± {v.std(ddof=1):.2f}" if len(v) > 1 else ""
+        lines.append(f"| {name} | {seeds} | {v.mean():.2f}{spread_} | {np.nanmean(occupied):.2f} | "
+                     f"{v.mean() - base:+.2f} | {'yes' if yes else 'no'} |")
+    if unfinished:
+        lines += ["", "Not yet finished: " + ", ".join(f"{os.path.basename(r['dir'])} ({r['reached']} of "
+                                                         f"{r['steps']})" for r in unfinished)]
+    return "\n".join(lines) + "\n"
+
+
+def coordinate_main(argv):
+    p = subcommand_parser("coordinate", "Which configurations of a Simple Spread study coordinate, by the "
+                                        "settings study's rule (results/spread_settings/PLAN.md).", runs=True)
+    p.add_argument("--control", required=True, help="the configuration the others change one thing of")
+    p.add_argument("--margin", type=float, default=COORDINATION_MARGIN,
+                   help=f"how far above the nearest reference a return must be (default: {COORDINATION_MARGIN:g})")
+    p.add_argument("--out", required=True, metavar="FILE.md", help="the table; the curves go beside it as FILE.png")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    a = p.parse_args(argv)
+    if not a.out.endswith(".md"):
+        p.error(f"--out must name a .md file; got {a.out}")
+    if os.path.exists(a.out) and not a.overwrite:
+        p.error(f"--out {a.out} exists already: give another, or --overwrite")
+    if not os.path.isdir(a.runs_dir):
+        p.error(f"{a.runs_dir}: not a folder")
+    runs = load_runs(a.runs_dir)
+    try:
+        text = coordinate_markdown(runs, a.control, a.margin)
+    except ValueError as e:
+        p.error(str(e))
+    write_text(a.out, text)
+    finished = [r for r in runs if not r["damaged"] and r["reached"] >= r["steps"]]
+    names = [a.control] + sorted({r["replay"] for r in finished} - {a.control})
+    arms = {n: [evaluations(r, "mean") for r in sorted(finished, key=lambda r: r["seed"]) if r["replay"] == n]
+            for n in names}
+    plot_arms(arms, "spread", a.out[:-3] + ".png", "spread: one setting changed at a time, uniform replay")
+    print(text, end="")
+    return a.out
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["coordinate"]:
+        return coordinate_main(argv[1:])
+    if argv[:1] == ["curves"]:
+        return curves_main(argv[1:])
     if argv[:1] == ["noise"]:
         return noise_main(argv[1:])
     if argv[:1] == ["confirm"]:

@@ -32,8 +32,9 @@ import grid
 import report
 from envs import OPTION_RANGES, TASKS, make_env
 from pcper import CONSISTENCY_TARGET, CONTROLLERS, INDEXES, STRATEGIES
-from training import (ALGOS, READS, CheckpointError, Run, episode_returns, finished_without_checkpoint, first_line,
-                      learner, read_config, single_run_config, task_env, truncate_csv, unread, write_json)
+from references import POLICIES, SCRIPTED, make_policy
+from training import (ALGOS, COORDINATION, READS, CheckpointError, Run, episode_returns, finished_without_checkpoint,
+                      first_line, learner, read_config, single_run_config, task_env, truncate_csv, unread, write_json)
 
 # what --resume may be given: how far and how the run goes on, never what it is (config.json holds that)
 RESUME_FLAGS = ("--steps", "--stop-at", "--checkpoint-minutes", "--no-progress")
@@ -187,6 +188,10 @@ def learner_arguments(a):
     a("--hidden", type=positive(int), default=256, help="units in each of the two hidden layers")
     a("--alpha", dest="alpha0", type=positive(float), default=1.0, help="masac: initial entropy coefficient")
     a("--no-autotune", dest="autotune", action="store_false", help="masac: keep alpha fixed")
+    a("--actor-lr", type=positive(float), default=None, help="masac: the actors' Adam learning rate (default: --lr)")
+    a("--critic-layernorm", action="store_true", help="masac: LayerNorm before each hidden ReLU of the critics")
+    a("--shared-actor", action="store_true",
+      help="masac: one actor whose parameters every agent uses (agents of one observation and action size)")
     a("--explore-std", type=positive(float), default=0.1, help="matd3: Gaussian exploration noise, in action units")
     a("--target-std", type=positive(float), default=0.2, help="matd3: target policy smoothing noise")
     a("--target-clip", type=positive(float), default=0.5, help="matd3: clip of the smoothing noise")
@@ -450,9 +455,10 @@ def train_run(parser, args, argv):
         print(f"stopped at step {run.step}{why}, checkpoint written; continue with: "
               f"python run.py --resume {run_dir}", file=sys.stderr)
     else:
-        _, mean, total = run.last_eval
+        _, mean, total, measured = run.last_eval
+        occupied = f", {measured[COORDINATION.index('occupied')]:.2f} landmarks occupied" if measured else ""
         print(f"done: {run_dir}: step {run.step}, last evaluation return {mean:.3f} per agent "
-              f"({total:.3f} summed)", file=sys.stderr)
+              f"({total:.3f} summed){occupied}", file=sys.stderr)
     return run
 
 
@@ -539,31 +545,64 @@ def run_grid(parser, args, argv):
 
 
 def random_play(argv):
-    """Measure the return of uniform-random actions on a task's evaluation episodes and write it to
-    OUT/<task>.json, the report's random-play reference; an existing file is kept unless --overwrite."""
+    """Measure a reference policy's return on a task's evaluation episodes and write it to
+    OUT/<task>.json (uniform-random actions: the report's random-play reference) or
+    OUT/<task>_<policy>.json (Simple Spread's scripted policies); an existing file is kept unless
+    --overwrite."""
     p = Parser(prog="run.py random", description=" ".join(random_play.__doc__.split()))
     p.add_argument("--env", choices=list(TASKS), required=True, help="the task")
+    p.add_argument("--policy", choices=POLICIES, default="random",
+                   help="random: uniform actions; nearest or assignment (spread only): each agent steers to its "
+                   "nearest landmark, or to the landmark a central matching gives it (references.py)")
     p.add_argument("--episodes", type=positive(int), default=200, help="episodes (default: 200)")
     p.add_argument("--seed", type=non_negative_int, default=0, help="the evaluation seed and the actions' (default: 0)")
-    p.add_argument("--out", default=report.RANDOM_DIR, help="the folder for <task>.json (default: results/random)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing <task>.json")
+    p.add_argument("--out", default=None, help="the folder for the file (default: results/random for --policy "
+                   "random, results/reference otherwise)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing file")
     a = p.parse_args(argv)
-    path = os.path.join(a.out, f"{a.env}.json")
+    if a.policy in SCRIPTED and a.env != "spread":
+        p.error(f"--policy {a.policy} steers to Simple Spread's landmarks: it needs --env spread")
+    out = a.out if a.out is not None else report.RANDOM_DIR if a.policy == "random" else report.REFERENCE_DIR
+    path = os.path.join(out, f"{a.env}.json" if a.policy == "random" else f"{a.env}_{a.policy}.json")
     if os.path.exists(path) and not a.overwrite:
         p.error(f"{path} exists already (it may be a committed result): give another --out, or --overwrite")
-    env, rng = make_env(a.env), np.random.default_rng(a.seed)
-    returns = episode_returns(lambda obs: [rng.uniform(-1, 1, d).astype(np.float32) for d in env.act_dims],
-                              env, a.seed, a.episodes)
-    result = dict(env=a.env, episodes=a.episodes, seed=a.seed,
-                  policy="every action dimension uniform in [-1, 1] (the actor's range), each step",
-                  command=f"python run.py random --env {a.env} --episodes {a.episodes} --seed {a.seed}",
-                  **{"return": {agg: dict(mean=float(r.mean()), std=float(r.std(ddof=1)))
-                                for agg, r in (("mean", returns.mean(1)), ("sum", returns.sum(1)))}})
-    os.makedirs(a.out, exist_ok=True)
+    env = make_env(a.env)
+    policy = make_policy(a.policy, env, np.random.default_rng(a.seed))
+    returns, measured = episode_returns(policy, env, a.seed, a.episodes)
+    command = f"python run.py random --env {a.env} --episodes {a.episodes} --seed {a.seed}"
+    result = dict(env=a.env, policy=REFERENCE_TEXT[a.policy], episodes=a.episodes, seed=a.seed,
+                  command=command + (f" --policy {a.policy}" if a.policy != "random" else ""),
+                  **{"return": {agg: summary(r) for agg, r in (("mean", returns.mean(1)), ("sum", returns.sum(1)))}})
+    if measured is not None:
+        result["coordination"] = {k: summary(m) for k, m in zip(COORDINATION, measured.T)}
+    os.makedirs(out, exist_ok=True)
     write_json(path, result)
-    print(f"random play on {a.env}: {result['return']['mean']['mean']:.3f} per agent over {a.episodes} "
-          f"episodes; written to {path}", file=sys.stderr)
+    r = result["return"]["mean"]
+    print(f"{a.policy} on {a.env}: {r['mean']:.3f} ± {r['se']:.3f} (s.e.) per agent over {a.episodes} episodes; "
+          f"written to {path}", file=sys.stderr)
+    if measured is not None:
+        print(coordination_text(result["coordination"], env.options["N"]), file=sys.stderr)
     return path
+
+
+REFERENCE_TEXT = {"random": "every action dimension uniform in [-1, 1] (the actor's range), each step",
+                  "nearest": "each agent steers to its nearest landmark (references.py)",
+                  "assignment": "a central matching of agents to distinct landmarks each step, each agent "
+                                "steering to its own (references.py)"}
+
+
+def coordination_text(measures, n_landmarks):
+    """One line of Simple Spread's COORDINATION means with their standard errors."""
+    c = {k: f"{v['mean']:.3f} ± {v['se']:.3f}" for k, v in measures.items()}
+    return (f"coordination (mean ± s.e. over episodes): {c['occupied']} of {n_landmarks} landmarks occupied at the "
+            f"end; distance from a landmark to its nearest agent {c['landmark_dist']} at the end, "
+            f"{c['landmark_dist_avg']} over the episode; {c['collisions']} agent contacts (pairs x steps)")
+
+
+def summary(values):
+    """values (n,) -> their mean, sample std and the mean's standard error."""
+    std = float(values.std(ddof=1)) if len(values) > 1 else 0.0
+    return dict(mean=float(values.mean()), std=std, se=std / math.sqrt(len(values)))
 
 
 def evaluate_run(argv):
@@ -597,7 +636,7 @@ def evaluate_run(argv):
         p.error(f"RUN_DIR {a.run_dir}: cannot load its policy ({first_line(e)})")
     torch.set_num_threads(1)
     seed = config["seed"] if a.seed is None else a.seed
-    per_agent = episode_returns(lambda obs: policy.act(obs, deterministic=True)[0], env, seed, a.episodes)
+    per_agent, measured = episode_returns(lambda obs: policy.act(obs, deterministic=True)[0], env, seed, a.episodes)
     result = dict(run_dir=a.run_dir, step=int(state["step"]), env=config["env"], episodes=a.episodes, seed=seed,
                   command=f"python run.py evaluate {a.run_dir} --episodes {a.episodes} --seed {seed}")
     for aggregation, returns in (("mean", per_agent.mean(1)), ("sum", per_agent.sum(1))):
@@ -606,6 +645,9 @@ def evaluate_run(argv):
     print(f"{a.run_dir} at step {result['step']}, {a.episodes} episodes (seed {seed}): return per agent "
           f"{m['mean']:.3f}, per-episode std {m['std']:.3f}, 95 % interval [{m['low']:.3f}, {m['high']:.3f}]; "
           f"summed over agents {result['sum']['mean']:.3f}")
+    if measured is not None:
+        result["coordination"] = {k: summary(v) for k, v in zip(COORDINATION, measured.T)}
+        print(coordination_text(result["coordination"], env.options["N"]))
     if a.out is not None:
         os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
         write_json(a.out, result)

@@ -203,3 +203,63 @@ def test_psi_new_is_the_policy_before_the_updates_actor_step():
         np.testing.assert_allclose(new["mean"], b["mean"], rtol=1e-6, atol=1e-7)
         np.testing.assert_allclose(new["log_std"], b["log_std"], rtol=1e-6, atol=1e-7)
         assert not np.allclose(new["mean"], a["mean"], atol=1e-4)
+
+
+# --- settings beyond the paper's (the settings study): each flag reaches the learner -------------
+
+SPREAD = ([18] * 3, [5] * 3, 54)
+
+
+def learner_from_flags(*flags):
+    import run
+    import training
+    args = run.build_parser().parse_args(["--hidden", "16", *flags])
+    env = type("E", (), dict(obs_dims=SPREAD[0], act_dims=SPREAD[1], state_dim=SPREAD[2]))
+    return training.learner(args, env)
+
+
+def test_gamma_flag_reaches_the_target():
+    # the hand-made batch above checks that the target discounts by the learner's gamma
+    assert learner_from_flags("--gamma", "0.95").gamma == 0.95 and learner_from_flags().gamma == 0.99
+
+
+def test_actor_lr_moves_only_the_actors_step():
+    learner = learner_from_flags("--actor-lr", "3e-4")
+    assert [g["lr"] for g in learner.actor_opt.param_groups] == [3e-4]
+    assert [g["lr"] for g in learner.critic_opt.param_groups + learner.alpha_opt.param_groups] == [1e-3, 1e-3]
+    assert [g["lr"] for g in learner_from_flags().actor_opt.param_groups] == [1e-3]
+
+
+def test_critic_layernorm_normalises_each_hidden_layer_before_the_relu():
+    learner = learner_from_flags("--critic-layernorm")
+    critic = learner.critic
+    assert [tuple(g.shape) for g in critic.norm_gains] == [(6, 1, 16), (6, 1, 16)]
+    assert not list(learner_from_flags().critic.norm_gains) and not list(learner.actor.norm_gains)
+    with torch.no_grad():
+        for g, b in zip(critic.norm_gains, critic.norm_biases):  # gains and biases of their own
+            g.uniform_(0.5, 1.5), b.uniform_(-0.5, 0.5)
+        x = torch.randn(1, 7, critic.weights[0].shape[1])
+        out = critic(x)
+        for k in (0, 4):  # network by network, LayerNorm written out
+            h = x[0]
+            for layer, (w, bias) in enumerate(zip(critic.weights, critic.biases)):
+                h = h @ w[k] + bias[k, 0]
+                if layer < 2:
+                    z = (h - h.mean(-1, keepdim=True)) / torch.sqrt(h.var(-1, unbiased=False, keepdim=True) + 1e-5)
+                    h = torch.relu(z * critic.norm_gains[layer][k, 0] + critic.norm_biases[layer][k, 0])
+            torch.testing.assert_close(out[k], h, rtol=1e-5, atol=1e-5)
+
+
+def test_shared_actor_is_one_parameter_set_for_every_agent():
+    shared, own = learner_from_flags("--shared-actor"), learner_from_flags()
+    assert all(w.shape[0] == 1 for w in shared.actor.weights) and all(w.shape[0] == 3 for w in own.actor.weights)
+    assert sum(p.numel() for p in shared.actor.parameters()) * 3 == sum(p.numel() for p in own.actor.parameters())
+    obs = np.random.default_rng(0).normal(size=(4, 18)).astype(np.float32)
+    acts, psi = shared.act([obs, obs, obs[::-1]], deterministic=True)
+    np.testing.assert_allclose(acts[0], acts[1], atol=1e-6)  # one network: the same observation, the same action
+    np.testing.assert_allclose(acts[2], acts[0][::-1], atol=1e-6)
+    before = [p.detach().clone() for p in shared.actor.parameters()]
+    shared.update(random_rows(*SPREAD, 32, seed=1).sample(16))
+    assert all(not torch.equal(a, b) for a, b in zip(before, shared.actor.parameters()))
+    with pytest.raises(ValueError, match="one observation and action size"):
+        MASAC(*PUSHER, hidden=8, shared_actor=True)

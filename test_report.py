@@ -119,10 +119,12 @@ def test_grid_on_a_local_ray_instance(tmp_path):
     assert (run_dirs / "report" / "table.md").exists()
 
 
-def fake_run(root, env, replay, seed, evals, steps=None, name=None, zeta_target=0.04, window=1.0, age=40, **config):
+def fake_run(root, env, replay, seed, evals, steps=None, name=None, zeta_target=0.04, window=1.0, age=40,
+             occupied=None, **config):
     """A run folder whose evaluations (mean over agents) are `evals`, every 100 steps, with a budget
     of `steps` (default: the steps its evaluations reach, so that it is finished); its rows log the
-    window fraction `window` (with a window_violation of 0.03 for pc and pcper) and replay age `age`."""
+    window fraction `window` (with a window_violation of 0.03 for pc and pcper) and replay age `age`,
+    and with `occupied` an eval_occupied column of that value."""
     folder = root / (name or f"{env}__{replay}__{seed}__x" + "".join(f"_{v}" for v in config.values()))
     folder.mkdir(parents=True)
     steps = 100 * len(evals) if steps is None else steps
@@ -132,10 +134,12 @@ def fake_run(root, env, replay, seed, evals, steps=None, name=None, zeta_target=
     with open(folder / "progress.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["step", "eval_step", "eval_return_mean", "eval_return_sum", "zeta", "zeta_eff",
-                    "window_frac", "median_drift", "replay_age", "window_violation"])
+                    "window_frac", "median_drift", "replay_age", "window_violation"]
+                   + ["eval_occupied"] * (occupied is not None))
         for k, value in enumerate(evals):
             for step in (100 * k + 50, 100 * (k + 1)):  # two rows per evaluation, as with --log-every
-                w.writerow([step, 100 * (k + 1), value, 3 * value, 0.1, 0.2, window, 0.05, age, violation])
+                w.writerow([step, 100 * (k + 1), value, 3 * value, 0.1, 0.2, window, 0.05, age, violation]
+                           + [occupied] * (occupied is not None))
     return folder
 
 
@@ -290,7 +294,10 @@ def test_a_strategy_keeps_its_colour_in_both_figures(tmp_path, monkeypatch):
     fig2, fig3 = colours
     pcper = "pcper (paper's controller) (n=1)"
     assert fig2[pcper] == fig3[pcper] and fig2["uniform (n=1)"] == fig3["uniform (n=1)"]
-    assert len(set(fig2.values())) == 3
+    assert len({c for label, c in fig2.items() if "(n=" in label}) == 3
+    # Simple Spread's scripted references, as committed, are drawn as labelled lines
+    assert {label.split(" (")[0] for label in fig2 if label.startswith("scripted")} == {
+        "scripted: each agent to its nearest landmark", "scripted: agents matched to landmarks"}
 
 
 def test_every_configuration_gets_a_colour_of_its_own():
@@ -429,3 +436,117 @@ def test_the_committed_noise_confirm_and_long_reports_recompute_by_their_command
     run.main(["report", *argv, "--out", str(out)])
     with open(committed) as f:
         assert out.read_text() == f.read()
+
+
+# --- Simple Spread's references and report curves ----------------------------------------------
+
+def write_reference(folder, policy, value, occupied):
+    folder.mkdir(exist_ok=True)
+    (folder / f"spread_{policy}.json").write_text(json.dumps(
+        {"episodes": 500, "return": {"mean": {"mean": value, "std": 5.0, "se": 0.2}},
+         "coordination": {"occupied": {"mean": occupied}}}))
+
+
+def test_each_spread_cell_is_placed_among_random_and_the_scripted_references(tmp_path, monkeypatch):
+    refs = tmp_path / "reference"
+    write_reference(refs, "nearest", -15.0, 1.9)
+    write_reference(refs, "assignment", -6.0, 3.0)
+    monkeypatch.setattr(report, "REFERENCE_DIR", str(refs))
+    (tmp_path / "random").mkdir()
+    (tmp_path / "random" / "spread.json").write_text(json.dumps({"episodes": 200, "return": {"mean": {"mean": -25.0}}}))
+    for replay, value in (("uniform", -17.0), ("per", -10.0), ("pcper", -5.0), ("pc", -26.0)):
+        fake_run(tmp_path / "runs", "spread", replay, 0, [value])
+    table, _, _ = report.cells(report.load_runs(tmp_path / "runs"))
+    lines = report.reference_lines(table, random_dir=str(tmp_path / "random"), reference_dir=str(refs))
+    placed = lines[-1]
+    assert "uniform -17.00, between random and nearest" in placed
+    assert "per -10.00, between nearest and assignment" in placed
+    assert "pcper -5.00, above assignment" in placed and "pc -26.00, below random" in placed
+    assert report.reference_lines(table, reference_dir=str(tmp_path / "none")) == []
+
+
+def test_report_curves_gives_each_arm_its_return_at_each_budget(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(report, "REFERENCE_DIR", str(tmp_path / "none"))
+    for seed, late in ((0, -10.0), (1, -12.0)):  # evaluations every 100 steps to 1000
+        fake_run(tmp_path / "ours", "spread", "uniform", seed, [-20.0] * 4 + [late] * 6)
+    peer = tmp_path / "peer" / "seed0"
+    peer.mkdir(parents=True)
+    (peer / "evaluations.csv").write_text("frames,eval_return_mean,eval_return_std,episodes\n"
+                                          "500,-19,1,10\n1000,-15,1,10\n")
+    out = tmp_path / "side.md"
+    run.main(["report", "curves", str(tmp_path / "ours"), "--configurations", "uniform", "--peer",
+              f"peer={tmp_path / 'peer'}", "--budgets", "500,1000", "--out", str(out)])
+    text = out.read_text()
+    # at 500: [450, 500] holds the evaluation at 500 (-10 and -12); at 1000: [900, 1000]
+    assert "| uniform | 2 | -11.00 ± 1.41 | -11.00 ± 1.41 | – |" in text
+    assert "| peer | 1 | -19.00 (n=1) | -15.00 (n=1) | – |" in text
+    assert (tmp_path / "side.png").exists()
+    capsys.readouterr()
+    for flags, message in ((["--peer", "x=/nowhere"], "--peer x=/nowhere"),
+                           (["--configurations", "per"], "no finished runs of 'per'"),
+                           (["--budgets", "1000,500"], "--budgets must be positive and ascending")):
+        argv = ["report", "curves", str(tmp_path / "ours"), "--configurations", "uniform", "--budgets", "500,1000",
+                "--out", str(tmp_path / "other.md"), *flags]
+        with pytest.raises(SystemExit) as e:
+            run.main(argv)
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and message in err and len(err.strip().splitlines()) == 1
+        assert not (tmp_path / "other.md").exists()
+
+
+def test_the_peer_script_reads_benchmarls_evaluation_returns(tmp_path):
+    sys.path.insert(0, os.path.join(HERE, "peers"))
+    try:
+        import benchmarl_spread
+    finally:
+        sys.path.pop(0)
+    seed = {"absolute_metrics": {"return": [-1.0]}, "step_2": {"step_count": 2000, "return": [-18.0, -20.0]},
+            "step_1": {"step_count": 1000, "return": [-24.0, -26.0, -25.0]}}
+    (tmp_path / "bm" / "x").mkdir(parents=True)
+    (tmp_path / "bm" / "x" / "x.json").write_text(json.dumps({"pettingzoo": {"simple_spread": {"masac": {"seed_5": seed}}}}))
+    (tmp_path / "seed5").mkdir()
+    benchmarl_spread.write_evaluations(str(tmp_path / "bm"), str(tmp_path / "seed5"))
+    rows = list(csv.DictReader(open(tmp_path / "seed5" / "evaluations.csv")))
+    assert [(r["frames"], float(r["eval_return_mean"]), r["episodes"]) for r in rows] == [("1000", -25.0, "3"),
+                                                                                            ("2000", -19.0, "2")]
+    assert float(rows[1]["eval_return_std"]) == pytest.approx(np.sqrt(2), rel=1e-5)  # 6 digits
+    ((steps, returns),) = report.peer_curves(str(tmp_path))
+    assert steps.tolist() == [1000, 2000] and returns.tolist() == [-25.0, -19.0]
+
+
+def test_a_learner_setting_away_from_the_papers_names_its_configuration(tmp_path):
+    fake_run(tmp_path, "spread", "uniform", 0, [-20, -15])
+    fake_run(tmp_path, "spread", "uniform", 0, [-20, -12], gamma=0.95)
+    fake_run(tmp_path, "spread", "uniform", 0, [-20, -11], alpha0=0.01, autotune=False)
+    fake_run(tmp_path, "spread", "uniform", 0, [-20, -10], shared_actor=True, critic_layernorm=True)
+    table, _, duplicates = report.cells(report.load_runs(tmp_path))
+    assert sorted(table["spread", 200]) == ["uniform", "uniform alpha=0.01 fixed", "uniform critic LayerNorm shared actor",
+                                            "uniform gamma=0.95"]
+    assert not duplicates  # four configurations, seed 0 once each
+    assert report.label(dict(replay="per", gamma=0.99, batch_size=128, actor_lr=None)) == "per"
+
+
+def test_the_coordination_rule_needs_both_the_return_and_the_landmarks(tmp_path, monkeypatch, capsys):
+    refs = tmp_path / "reference"
+    write_reference(refs, "nearest", -15.0, 1.9)
+    monkeypatch.setattr(report, "REFERENCE_DIR", str(refs))
+    runs = tmp_path / "runs"
+    for seed in (20, 21):
+        fake_run(runs, "spread", "uniform", seed, [-20, -17], occupied=1.5)  # the control
+        fake_run(runs, "spread", "uniform", seed, [-20, -13.5 - seed % 2], occupied=2.5, gamma=0.95)  # -14.0: yes
+        fake_run(runs, "spread", "uniform", seed, [-20, -14.5], occupied=2.5, shared_actor=True,
+                 name=f"shared{seed}")  # 0.5 above: no
+        fake_run(runs, "spread", "uniform", seed, [-20, -13.0], occupied=1.8, critic_layernorm=True,
+                 name=f"norm{seed}")  # too few landmarks: no
+    out = tmp_path / "rule.md"
+    run.main(["report", "coordinate", str(runs), "--control", "uniform", "--out", str(out)])
+    rows = {line.split(" | ")[0][2:]: line.split(" | ") for line in out.read_text().splitlines() if line.startswith("| uniform")}
+    assert rows["uniform"][2:] == ["-17.00 ± 0.00", "1.50", "+0.00", "no |"]
+    assert rows["uniform gamma=0.95"][2:] == ["-14.00 ± 0.71", "2.50", "+3.00", "yes |"]
+    assert rows["uniform shared actor"][-1] == "no |" and rows["uniform critic LayerNorm"][-1] == "no |"
+    assert (tmp_path / "rule.png").exists()
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        run.main(["report", "coordinate", str(runs), "--control", "per", "--out", str(tmp_path / "x.md")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "--control: no finished spread runs of 'per'" in err and not (tmp_path / "x.md").exists()

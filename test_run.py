@@ -41,6 +41,10 @@ def test_smoke_every_task_and_strategy(tmp_path, env, replay):
     last = log[-1]
     assert last["eval_step"] == "100" and np.isfinite(float(last["eval_return_mean"]))
     assert np.isfinite(float(last["critic_loss"])) and float(last["alpha_0"]) > 0
+    if env == "spread":  # the coordination measures of the evaluation, on Simple Spread only
+        assert 0 <= float(last["eval_occupied"]) <= 3 and float(last["eval_landmark_dist"]) >= 0
+    else:
+        assert all(last[f"eval_{k}"] == "" for k in training.COORDINATION)
     if replay in ("pc", "pcper"):
         assert 0 < float(last["window_frac"]) <= 1 and float(last["zeta"]) > 0
     if replay == "is":

@@ -19,7 +19,7 @@ import warnings
 import numpy as np
 import torch
 
-from envs import make_env
+from envs import coordination, make_env
 from masac import MASAC
 from matd3 import MATD3
 from pcper import STRATEGIES, ReplayBuffer
@@ -28,7 +28,7 @@ from pcper import STRATEGIES, ReplayBuffer
 ALGOS = {"masac": "gaussian", "matd3": "deterministic"}
 # settings added after runs were recorded, with the value every earlier run had
 LATER_SETTINGS = dict(algo="masac", drift="gaussian", explore_std=0.1, target_std=0.2, target_clip=0.5,
-                      policy_delay=2)
+                      policy_delay=2, actor_lr=None, critic_layernorm=False, shared_actor=False)
 
 
 # --- the task, the learner, and the loop ----------------------------------------------------------
@@ -48,26 +48,39 @@ def episode_seed(seed, episode):
     return (seed * 1_000_003 + episode) % 2**31
 
 
+# Simple Spread's measures of an evaluation episode (envs.coordination): at the last step, the mean over
+# landmarks of the distance to the nearest agent, then that distance averaged over the episode's steps,
+# agent pairs in contact summed over the steps, and the landmarks occupied at the last step
+COORDINATION = ("landmark_dist", "landmark_dist_avg", "collisions", "occupied")
+
+
 def episode_returns(policy, env, seed, episodes):
-    """Per-agent returns (episodes, N) of policy(obs) -> actions on the evaluation episodes: the same
-    episodes, by their seeds, at every evaluation."""
-    totals = []
+    """policy(obs) -> actions on the evaluation episodes (the same episodes, by their seeds, at every
+    evaluation): per-agent returns (episodes, N), and on Simple Spread each episode's COORDINATION
+    (episodes, 4); None for the other tasks."""
+    totals, measured, spread = [], [], env.name == "spread"
     for k in range(episodes):
         obs, _ = env.reset(seed=episode_seed(seed + 7919, k))
-        ret, done = np.zeros(env.n_agents), False
+        ret, done, steps = np.zeros(env.n_agents), False, []
         while not done:
             obs, _, rew, terminated, truncated = env.step(policy(obs))
             ret += rew
             done = terminated or truncated
+            if spread:
+                steps.append(coordination(*env.layout()))
         totals.append(ret)
-    return np.array(totals)
+        if spread:
+            steps = np.array(steps)  # (T, 3): distance, pairs in contact, occupied
+            measured.append([steps[-1, 0], steps[:, 0].mean(), steps[:, 1].sum(), steps[-1, 2]])
+    return np.array(totals), np.array(measured) if spread else None
 
 
 def evaluate(learner, env, seed, episodes):
-    """The deterministic policy's mean return over the evaluation episodes, as (mean over agents,
-    sum over agents)."""
-    totals = episode_returns(lambda obs: learner.act(obs, deterministic=True)[0], env, seed, episodes).mean(axis=0)
-    return float(totals.mean()), float(totals.sum())
+    """The deterministic policy on the evaluation episodes: its mean return (mean over agents, sum
+    over agents), and the mean of each COORDINATION measure on Simple Spread (None elsewhere)."""
+    returns, measured = episode_returns(lambda obs: learner.act(obs, deterministic=True)[0], env, seed, episodes)
+    totals = returns.mean(axis=0)
+    return float(totals.mean()), float(totals.sum()), None if measured is None else tuple(measured.mean(axis=0).tolist())
 
 
 def learner(args, e):
@@ -81,7 +94,8 @@ def learner(args, e):
                  correction=args.replay if args.replay in ("is", "refer") else "none",
                  is_clip=args.is_clip, is_normalize=args.is_normalize, refer_c=args.refer_c,
                  refer_a=args.refer_a, refer_d=args.refer_d, refer_eta=args.refer_eta,
-                 refer_beta0=args.refer_beta0)
+                 refer_beta0=args.refer_beta0, actor_lr=args.actor_lr, critic_layernorm=args.critic_layernorm,
+                 shared_actor=args.shared_actor)
 
 
 class Run:
@@ -106,7 +120,7 @@ class Run:
         self.step, self.episode, self.episode_actions = 0, 0, []
         self.episode_return = np.zeros(e.n_agents)
         self.finished = []  # per-agent returns of episodes finished since the last row
-        self.last_eval = (None, None, None)
+        self.last_eval = (None, None, None, None)  # step, mean, sum, coordination
         self.losses, self.dropped, self.diagnostics, self.fidelity = [], [], [], []
         self.stop_requested = None  # the name of the signal that asked the loop to stop
         self.saved_step = None
@@ -163,6 +177,7 @@ class Run:
                                   f"(it lacks {sorted(set(keys) - set(state))})")
         for key in keys:
             setattr(self, key, state[key])
+        self.last_eval = (*self.last_eval, None)[:4]  # a checkpoint from before coordination was measured
         self.saved_step = self.step
 
     def start_episode(self):
@@ -262,6 +277,7 @@ class Run:
                    episode_return_mean=float(finished.mean()) if finished is not None else None,
                    episode_return_sum=float(finished.sum()) if finished is not None else None,
                    eval_step=self.last_eval[0], eval_return_mean=self.last_eval[1], eval_return_sum=self.last_eval[2],
+                   **{f"eval_{k}": v for k, v in zip(COORDINATION, self.last_eval[3] or [None] * len(COORDINATION))},
                    critic_loss=float(np.mean([c for c, _, _ in losses])) if losses else None,
                    actor_loss=float(np.mean(actor_losses)) if actor_losses else None,
                    zeta=s["zeta"], zeta_eff=s["zeta_eff"], window_frac=s["window_frac"],
@@ -352,7 +368,8 @@ READS = {
        for k in ("refer_c", "refer_a", "refer_d", "refer_eta", "refer_beta0")},
     **{k: ("--algo matd3", lambda a: a.algo == "matd3")
        for k in ("explore_std", "target_std", "target_clip", "policy_delay")},
-    **{k: ("--algo masac", lambda a: a.algo == "masac") for k in ("alpha0", "autotune")},
+    **{k: ("--algo masac", lambda a: a.algo == "masac")
+       for k in ("alpha0", "autotune", "actor_lr", "critic_layernorm", "shared_actor")},
 }
 
 
