@@ -26,6 +26,8 @@ import importlib.util
 import itertools
 import math
 import os
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -431,7 +433,7 @@ def make_run(strategy, agents, rows, hidden, refresh_rows=None, refresh_every=No
     """A training.Run on Simple Spread with `agents` agents and the paper's settings, learning from step 1,
     its buffer filled to `rows` rows, on `threads` torch threads (None: run.py's default). It never
     evaluates, logs or checkpoints."""
-    never = str(10 ** 12)
+    never = str(run.MAX_COUNT)  # the largest count a flag takes: never reached
     parser = run.build_parser()
     refresh = [] if refresh_rows is None else ["--refresh-rows", str(refresh_rows)]  # None: run.py's default
     refresh += [] if refresh_every is None else ["--refresh-every", str(refresh_every)]
@@ -648,29 +650,40 @@ def bench_end_to_end(rows, steps, rounds, hidden):
 
 
 def bench_threads(rows, steps, rounds, hidden):
-    """A lone run's steps per second on one torch thread against run.py's default (every core it may
-    use, up to THREAD_CAP), rounds alternating; torch's thread count is per process, so each round
-    sets its run's."""
+    """A lone run's steps per second on one torch thread against run.py's default (--threads auto),
+    on a quiet machine and while a second process keeps one core busy; the four cases take turns,
+    round by round. Torch's thread count is per process: the --threads 1 run sets its own, the auto
+    run's chooser sets its count at every update it changes."""
     runs = {"--threads 1": make_run("pcper", 3, rows, hidden, threads=1),
-            "default": make_run("pcper", 3, rows, hidden, threads=None)}
-    seconds = {name: [] for name in runs}
+            "auto": make_run("pcper", 3, rows, hidden, threads=None)}
+    seconds = {(load, name): [] for load in ("quiet", "busy") for name in runs}
     for _ in range(rounds):
-        for name, r in runs.items():
-            torch.set_num_threads(r.args.threads)
-            r.args.stop_at = r.step + steps
-            start = time.perf_counter()
-            r.train()
-            seconds[name].append(time.perf_counter() - start)
-    rate = {name: steps / float(np.median(t)) for name, t in seconds.items()}
+        for load in ("quiet", "busy"):
+            busy = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if load == "busy" else None
+            try:
+                for name, r in runs.items():
+                    if r.chooser is None:
+                        torch.set_num_threads(r.args.threads)
+                    r.args.stop_at = r.step + steps
+                    start = time.perf_counter()
+                    r.train()
+                    seconds[load, name].append(time.perf_counter() - start)
+            finally:
+                if busy is not None:
+                    busy.kill()
+                    busy.wait()
+    rate = {case: steps / float(np.median(t)) for case, t in seconds.items()}
+    chosen = runs["auto"].chooser.chosen
     lines = [f"## A lone run's threads: Simple Spread, MASAC + pcper, {rows:.0e} rows, {os.cpu_count()} cores",
              "",
-             f"{rounds} alternating rounds of {steps} learning steps each (act, env step, add, update, refresh); "
-             "steps/s from the median round:",
+             f"{rounds} rounds of {steps} learning steps each (act, env step, add, update, refresh), the four "
+             "cases taking turns; busy: a second process spins on one core meanwhile. steps/s from the median "
+             f"round; auto tries 1 and {runs['auto'].chooser.most} threads (it ended on {chosen}):",
              "",
-             "| | threads | steps/s | x --threads 1 |",
-             "|---|---:|---:|---:|"]
-    lines += [f"| {name} | {runs[name].args.threads} | {rate[name]:.1f} | {rate[name] / rate['--threads 1']:.3f} |"
-              for name in runs]
+             "| machine | threads | steps/s | x --threads 1 |",
+             "|---|---|---:|---:|"]
+    lines += [f"| {load} | {name} | {rate[load, name]:.1f} | {rate[load, name] / rate[load, '--threads 1']:.3f} |"
+              for load, name in seconds]
     print("\n" + "\n".join(lines), flush=True)
     return lines
 

@@ -24,8 +24,9 @@ TASKS = {
     "pusher": dict(agent_obsk=1),
 }
 # the range each numeric option may take (low, high; None: unbounded)
-OPTION_RANGES = {"N": (1, None), "max_cycles": (1, None), "local_ratio": (0, 1), "n_walkers": (1, None),
-                 "agent_obsk": (0, None)}
+# (the upper bounds: beyond them a task takes hours to build or step, or more memory than a machine has)
+OPTION_RANGES = {"N": (1, 100), "max_cycles": (1, 10 ** 6), "local_ratio": (0, 1), "n_walkers": (1, 100),
+                 "agent_obsk": (0, 100)}
 _MAMUJOCO = {"halfcheetah": ("HalfCheetah", "6x1"), "hopper": ("Hopper", "3x1"), "pusher": ("Pusher", "3p")}
 
 

@@ -13,28 +13,24 @@ import sys
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
-import torch
 
-from training import finished_without_checkpoint, logged_step, read_config, single_run_config, unread
+from training import next_action, read_config, run_state, single_run_config, unread
 
 
 def pending(planned):
     """planned: [(Namespace, argv)] of the grid's runs -> the argv of each run still to do: a new
-    run's own, or --resume for an interrupted one. Complete runs are skipped, and said so: a run
-    whose checkpoint is gone (committed results keep none) is complete when its progress.csv
-    reached the budget. ValueError, before anything runs, for such a run asked to go further."""
+    run's own, or --resume for an earlier folder of the same experiment (training.next_action decides
+    for the grid as for --resume). Complete runs are skipped, and said so. ValueError, before
+    anything runs, for a folder that cannot reach the grid's budget."""
     jobs = []
     for job_args, job in planned:
         existing = find_run(job_args)
-        done = (checkpoint_step(existing) or logged_step(existing)) if existing else 0
-        if existing and done >= job_args.steps:
-            print(f"skip {existing}: complete ({done} steps)", file=sys.stderr)
+        action = next_action(existing, job_args.steps) if existing else "new"
+        if action == "done":
+            print(f"skip {existing}: complete ({run_state(existing)[1]} steps)", file=sys.stderr)
             continue
-        if existing and finished_without_checkpoint(existing):
-            raise ValueError(f"{existing} finished its {done} steps and has no checkpoint.pt to continue from "
-                             f"(results are kept without them): it cannot go on to {job_args.steps}; give "
-                             "another --runs-dir for a longer run")
-        jobs.append(resume_job(existing, job_args) if existing else job)
+        # a run stopped before its first checkpoint is started over in its folder: nothing to keep
+        jobs.append(job if action == "new" else resume_job(existing, job_args) + ["--restart"] * (action == "restart"))
     return jobs
 
 
@@ -72,15 +68,6 @@ def same_experiment(a, b):
     settings that the run does not read (a uniform run's refresh, say) may differ."""
     differ_freely = {"steps", "runs_dir"} | unread(a) | unread(b)
     return {k: v for k, v in a.items() if k not in differ_freely} == {k: v for k, v in b.items() if k not in differ_freely}
-
-
-def checkpoint_step(run_dir):
-    """The step of run_dir's checkpoint: 0 without one, or with one that cannot be read (resuming
-    it then says what is wrong)."""
-    try:
-        return torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["step"]
-    except Exception:  # missing, truncated or foreign
-        return 0
 
 
 def run_processes(commands, workers):

@@ -53,6 +53,7 @@ import itertools
 import json
 import math
 import os
+import zipfile
 from dataclasses import dataclass
 
 import numpy as np
@@ -83,6 +84,7 @@ CONSISTENCY_TARGET = 1.0
 FAN = 32  # rows per block, and children per node of the ladder index's hierarchy
 MAX_RUNGS = 1023  # the ladder's size limit: the ladder index keeps a sum per block and rung
 TOP = 4096  # the hierarchy stops once a level has at most this many nodes (one cumsum draws there)
+REDRAWS = 8  # rounds of redrawing the ladder's rare draws that rounding lands outside the window
 _TINY, _HUGE = float(np.finfo(np.float32).tiny), float(np.finfo(np.float32).max)  # priorities are float32
 
 
@@ -402,6 +404,13 @@ class FlatIndex:
 _BEFORE = np.triu(np.ones((FAN, FAN)), 1)  # weights @ _BEFORE: the mass of each child's elders
 
 
+def _distinct(values):
+    """The distinct values of an int array (k,), ascending: np.unique's answer at a fraction of its
+    cost on the short arrays an update writes."""
+    a = np.sort(values)
+    return a[np.concatenate(([True], a[1:] != a[:-1]))] if len(a) else a
+
+
 def _choose(weights, u):
     """One descent step per draw: weights (B, FAN) of the children, u (B,) in [0, their sum).
 
@@ -439,13 +448,14 @@ class LadderIndex:
         while sizes[-1] > TOP:
             sizes.append(-(-sizes[-1] // FAN))
         self._mass = [np.zeros(sizes[l + 1] * FAN if l + 1 < len(sizes) else sizes[l]) for l in range(len(sizes))]
-        # per block and bucket, block-major: a row's old and new bucket share cache lines
-        self._bucket_mass = np.zeros((len(self._mass[0]), self._n_buckets + 1))
+        # per block, the summed priority of its rows in buckets <= k, for every bucket k (block-major):
+        # a block's window mass at any level is one read, and a block is summed from its rows alone
+        self._bucket_cum = np.zeros((len(self._mass[0]), self._n_buckets + 1))
         self._window_level = ladder.R if ladder is not None else 0  # the bucket index the window mass is at
         # PER weights' normaliser needs the window's minimum priority: per bucket and block, exact
         self._block_min = np.full((self._n_buckets + 1, n_blocks), np.inf) if per_weights else None
         self._bucket_min = np.full(self._n_buckets + 1, np.inf) if per_weights else None
-        self._used = 0  # with PER weights: blocks that have held rows (past them every minimum is inf)
+        self._used = 0  # blocks that have held rows: past them every sum is 0 and every minimum inf
 
     def _level(self, rung):
         return rung + self.ladder.R if self.ladder is not None else 0
@@ -460,49 +470,55 @@ class LadderIndex:
         if len(rows) == 1:
             return self.set_one(int(rows[0]), priority[0])
         bucket = self.ladder.bucket(self.drift[rows]) if self.ladder is not None else np.zeros(len(rows), np.int16)
-        # the sums add exactly the float32 values stored, in float64 (float32 to float64 is exact)
-        priority = priority.astype(np.float32)
-        old_bucket, old_p, blocks = self.bucket[rows], self.priority[rows], rows // FAN
-        # (block, bucket) as one flat index: NumPy's 1-d add.at is several times faster than 2-d, and
-        # many times faster given values of the array's own dtype
-        cell, flat = blocks * self._bucket_mass.shape[1], self._bucket_mass.reshape(-1)
-        np.add.at(flat, cell + old_bucket, np.negative(old_p, dtype=np.float64))
-        np.add.at(flat, cell + bucket, priority.astype(np.float64))
-        np.add.at(self._count, old_bucket, -1)
-        np.add.at(self._count, bucket, 1)
-        level = self._window_level
-        inside, was_inside = priority * (bucket <= level), old_p * (old_bucket <= level)
-        self._add_mass(blocks, np.subtract(inside, was_inside, dtype=np.float64))
-        self.bucket[rows], self.priority[rows] = bucket, priority
-        if self._block_min is not None:
-            self._used = max(self._used, int(blocks.max()) + 1)
-            self._refresh_min(np.concatenate([old_bucket, bucket]), np.concatenate([blocks, blocks]))
+        self._store(rows, bucket, priority.astype(np.float32))
 
     def set_one(self, row, priority):
-        """set() for one row (every environment step's add) in Python scalars: the same float64
-        sums, without the dozens of array calls that cost far more than the arithmetic."""
-        priority = float(np.float32(priority))  # the sums add exactly the value stored
+        """set() for one row (an int), every environment step's add: its bucket by bisect, and its
+        block summed by _rebuild's arithmetic on slices, without fancy indexing."""
         bucket = bisect.bisect_left(self._zetas, float(self.drift[row])) if self.ladder is not None else 0
-        old_bucket, old_p, block = int(self.bucket[row]), float(self.priority[row]), row // FAN
-        self._bucket_mass[block, old_bucket] -= old_p
-        self._bucket_mass[block, bucket] += priority
+        old_bucket, block = int(self.bucket[row]), row // FAN
         self._count[old_bucket] -= 1
         self._count[bucket] += 1
-        level = self._window_level
-        delta, node = priority * (bucket <= level) - old_p * (old_bucket <= level), block
-        for mass in self._mass:
-            mass[node] += delta
-            node //= FAN
         self.bucket[row], self.priority[row] = bucket, priority
+        self._used = max(self._used, block + 1)
+        rows = slice(block * FAN, block * FAN + FAN)
+        cum = np.cumsum(np.bincount(self.bucket[rows], self.priority[rows].astype(np.float64),
+                                    self._bucket_cum.shape[1]))
+        self._bucket_cum[block], self._mass[0][block] = cum, cum[self._window_level]
+        node = block
+        for below, above in zip(self._mass, self._mass[1:]):
+            node //= FAN
+            above[node] = below[node * FAN:node * FAN + FAN].sum()
         if self._block_min is not None:
-            self._used = max(self._used, block + 1)
             self._refresh_min(np.array([old_bucket, bucket]), np.array([block, block]))
 
-    def _add_mass(self, blocks, delta):
-        """Add delta (m,) of window mass to blocks (m,) and their ancestors (duplicates add up)."""
-        for mass in self._mass:
-            np.add.at(mass, blocks, delta)
-            blocks = blocks // FAN
+    def _store(self, rows, bucket, priority):
+        """Write rows' (m,) buckets and float32 priorities, then rebuild the sums of their blocks."""
+        old_bucket, blocks = self.bucket[rows], rows // FAN
+        self._count -= np.bincount(old_bucket, minlength=len(self._count))
+        self._count += np.bincount(bucket, minlength=len(self._count))
+        self.bucket[rows], self.priority[rows] = bucket, priority
+        self._used = max(self._used, int(blocks.max()) + 1)
+        self._rebuild(_distinct(blocks))
+        if self._block_min is not None:
+            self._refresh_min(np.concatenate([old_bucket, bucket]), np.concatenate([blocks, blocks]))
+
+    def _rebuild(self, blocks):
+        """Recompute the sums of blocks (k,), distinct and ascending, from their FAN stored rows, and
+        the window mass of their ancestors from their children. Every sum is then a function of the
+        rows stored now: a priority that dwarfed its block-mates leaves no residue once it is gone
+        (sums kept by adding deltas lose the smaller rows' share for good). set_one does the same
+        arithmetic for one block."""
+        rows = blocks[:, None] * FAN + np.arange(FAN)
+        width = self._bucket_cum.shape[1]
+        cells = (np.arange(len(blocks))[:, None] * width + self.bucket[rows]).ravel()
+        # float32 to float64 is exact; a cell sums at most FAN values, in row order, afresh
+        mass = np.bincount(cells, self.priority[rows].ravel().astype(np.float64), len(blocks) * width)
+        cum = np.cumsum(mass.reshape(-1, width), axis=1)
+        self._bucket_cum[blocks], self._mass[0][blocks] = cum, cum[:, self._window_level]
+        for below, above in zip(self._mass, self._mass[1:]):
+            blocks = _distinct(blocks // FAN)
+            above[blocks] = below.reshape(-1, FAN)[blocks].sum(axis=1)
 
     def _refresh_min(self, buckets, blocks):
         """Recompute the minimum priority of the touched (bucket, block) pairs and buckets."""
@@ -580,45 +596,52 @@ class LadderIndex:
         return weight / max(self._mass[-1].sum(), np.finfo(np.float64).tiny)  # all 0 for an empty window
 
     def _move_window(self, level):
-        """Put the window mass at bucket index `level`: add or drop whole buckets' block sums."""
-        if level > self._window_level:
-            self._mass[0] += self._bucket_mass[:, self._window_level + 1:level + 1].sum(axis=1)
-        else:
-            self._mass[0] -= self._bucket_mass[:, level + 1:self._window_level + 1].sum(axis=1)
-            np.maximum(self._mass[0], 0.0, out=self._mass[0])  # rounding residue below 0
-        for below, above in zip(self._mass, self._mass[1:]):  # parents summed afresh: no residue
+        """Put the window mass at bucket index `level`: each block's sum of its buckets <= level,
+        and every parent summed afresh from its children."""
+        self._mass[0][:self._used] = self._bucket_cum[:self._used, level]
+        for below, above in zip(self._mass, self._mass[1:]):
             n = len(below) // FAN
             above[:n] = below.reshape(n, FAN).sum(axis=1)
         self._window_level = level
 
     def _sample_fast(self, batch_size, level, rng):
         """Draw rows with P proportional to priority over buckets <= level, top node to row."""
+        if not self._count[:level + 1].any():
+            raise ValueError(f"the window at zeta={self.ladder.zeta(level - self.ladder.R):.3g} is empty "
+                             "(min_window and clamp_zeta are off): nothing to sample")
         if self._window_level != level:
             self._move_window(level)
-        top = self._mass[-1]
-        below = np.cumsum(top)
+        below = np.cumsum(self._mass[-1])
         if not below[-1] > 0:
-            if not self._count[:level + 1].any():
-                raise ValueError(f"the window at zeta={self.ladder.zeta(level - self.ladder.R):.3g} is empty "
-                                 "(min_window and clamp_zeta are off): nothing to sample")
             raise ValueError("the window holds no row with positive priority: nothing to sample")
-        u = rng.random(batch_size) * below[-1]
-        node = np.minimum(np.searchsorted(below, u, side="right"), len(top) - 1)
-        u -= below[node] - top[node]
-        for mass in self._mass[-2::-1]:  # a node's children are one contiguous run of FAN: one take
-            child, u = _choose(mass.reshape(-1, FAN).take(node, axis=0), u)
-            node = node * FAN + child
-        weights = self.priority.reshape(-1, FAN).take(node, axis=0)  # float32: the matmul casts to float64
-        if self._count[level + 1:self._empty].any():  # some stored rows lie outside the window
-            weights *= self.bucket.reshape(-1, FAN).take(node, axis=0) <= level
-        child, u = _choose(weights, u)
-        idx = node * FAN + child
-        # Rounding (or a node whose window mass is only a rounding residue) can land a draw on a
-        # row outside the window; redrawing those keeps the distribution exact.
-        missed = weights[np.arange(batch_size), child] <= 0
-        if missed.any():
-            idx[missed] = self._sample_fast(int(missed.sum()), level, rng)
+        # Rounding can land a draw on a row of weight 0 (outside the window); redrawing those keeps
+        # the distribution exact. A few rounds always suffice in practice; should they not, the
+        # reference functions draw the rest over the window, exactly.
+        idx, todo = np.empty(batch_size, np.int64), np.arange(batch_size)
+        for _ in range(REDRAWS):
+            drawn, hit = self._descend(len(todo), level, below, rng)
+            idx[todo[hit]] = drawn[hit]
+            todo = todo[~hit]
+            if not len(todo):
+                return idx
+        idx[todo] = sample_indices(self.priority, self.bucket <= level, len(todo), rng)
         return idx
+
+    def _descend(self, batch_size, level, below, rng):
+        """batch_size draws, each from the top level's cumulative mass `below` down to a row: the rows
+        (B,) and whether each landed on a row of positive weight (B,) bool."""
+        u = rng.random(batch_size) * below[-1]
+        top = self._mass[-1]
+        node = np.minimum(np.searchsorted(below, u, side="right"), len(top) - 1)
+        u = np.maximum(u - (below[node] - top[node]), 0.0)  # rounding may leave u a hair below 0
+        levels = [m.reshape(-1, FAN) for m in self._mass[-2::-1]] + [self.priority.reshape(-1, FAN)]
+        for depth, mass in enumerate(levels):  # a node's children are one contiguous run of FAN: one take
+            weights = mass.take(node, axis=0)  # the rows' float32: the matmul casts to float64
+            if depth == len(levels) - 1 and self._count[level + 1:self._empty].any():
+                weights *= self.bucket.reshape(-1, FAN).take(node, axis=0) <= level  # rows outside the window
+            child, u = _choose(weights, u)
+            node, u = node * FAN + child, np.maximum(u, 0.0)
+        return node, weights[np.arange(batch_size), child] > 0
 
     # --- checkpoints ----------------------------------------------------------------------------
 
@@ -627,7 +650,7 @@ class LadderIndex:
         follows the rows stored, not the capacity."""
         used = -(-n // FAN)
         out = dict(priority=self.priority[:n], bucket=self.bucket[:n], count=self._count,
-                   bucket_mass=self._bucket_mass[:used], window_level=np.int64(self._window_level))
+                   bucket_cum=self._bucket_cum[:used], window_level=np.int64(self._window_level))
         out.update({f"mass{l}": m[:-(-used // FAN ** l)] for l, m in enumerate(self._mass)})
         if self._block_min is not None:
             out.update(block_min=self._block_min[:, :used], bucket_min=self._bucket_min)
@@ -635,7 +658,10 @@ class LadderIndex:
 
     def restore(self, f, n):
         self.priority[:n], self.bucket[:n], self._count[:] = f["priority"], f["bucket"], f["count"]
-        self._bucket_mass[:len(f["bucket_mass"])] = f["bucket_mass"]
+        if "bucket_cum" in f:
+            self._bucket_cum[:len(f["bucket_cum"])] = f["bucket_cum"]
+        else:  # a buffer saved before the cumulative sums: per-bucket sums, summed along
+            self._bucket_cum[:len(f["bucket_mass"])] = np.cumsum(f["bucket_mass"], axis=1)
         for l, m in enumerate(self._mass):
             saved = f[f"mass{l}"]
             m[:len(saved)] = saved
@@ -645,7 +671,7 @@ class LadderIndex:
         self._window_level, self._used = int(f["window_level"]), -(-n // FAN)
 
     def nbytes(self):
-        arrays = [self.priority, self.bucket, self._count, self._bucket_mass, *self._mass]
+        arrays = [self.priority, self.bucket, self._count, self._bucket_cum, *self._mass]
         return sum(a.nbytes for a in arrays + ([self._block_min] if self._block_min is not None else []))
 
 
@@ -898,7 +924,10 @@ class ReplayBuffer:
 
     def consistent(self, idx, psi_new):
         """The strict form of Definition 1: refresh rows idx from psi_new and return (B,) bool,
-        True where the row is zeta_eff-consistent now (zeta_eff of the last sample call)."""
+        True where the row is zeta_eff-consistent now (zeta_eff of the last sample call). A strategy
+        without a window (uniform, per, is, refer) replays every row: all True."""
+        if not self.windowed:
+            return np.ones(len(_check_idx(idx, self.size)), bool)
         return consistency_window(self.update_drift(idx, psi_new), self.zeta_eff)
 
     def refresh_drift(self, psi_fn, rows=None, joint=False):
@@ -1025,8 +1054,16 @@ class ReplayBuffer:
 
     @classmethod
     def load(cls, path):
-        """Rebuild a buffer written by save(); sampling continues exactly where it stopped."""
-        return _load(cls, path)
+        """Rebuild a buffer written by save(); sampling continues exactly where it stopped. A file
+        that is not one (damaged, foreign, or another version's) raises ValueError naming it."""
+        try:
+            return _load(cls, path)
+        except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as e:
+            text = str(e).strip().splitlines()
+            if text and text[0].startswith(str(path)):
+                raise ValueError(text[0]) from None
+            raise ValueError(f"{path} is not a buffer written by ReplayBuffer.save ({type(e).__name__}"
+                             f"{': ' + text[0] if text else ''})") from None
 
     def nbytes(self):
         """Bytes held by the buffer's arrays (the float32 `record` is the raw payload)."""
@@ -1063,6 +1100,9 @@ def _check_settings(strategy, kind, obs_dims, act_dims, zeta_target, kappa, alph
             raise ValueError(f"{name} must be one of {list(allowed)}; got {value!r}")
     if not (isinstance(window_frac, (int, float)) and 0 < window_frac <= 1):
         raise ValueError(f"window_frac must be in (0, 1]; got {window_frac!r}")
+    if controller != "paper" and not STRATEGIES[strategy]["windowed"]:
+        raise ValueError(f"controller={controller!r} moves a consistency window, which strategy={strategy!r} has "
+                         "none of: it applies to pc and pcper")
     if len(obs_dims) != len(act_dims) or not len(obs_dims):
         raise ValueError(f"obs_dims and act_dims must list the same N >= 1 agents; "
                          f"got {len(obs_dims)} and {len(act_dims)}")
@@ -1124,7 +1164,8 @@ def _rows(name, x, width, n):
     """x as an (n, width) array, its shape checked; one row may come as (width,)."""
     a = _array(name, x)
     if a.shape != (n, width) and not (n == 1 and a.shape == (width,)):
-        raise ValueError(f"{name} must have shape ({n}, {width}); got {a.shape}")
+        shape = f"({width},) for one row" if n == 1 else f"({n}, {width})"
+        raise ValueError(f"{name} must have shape {shape}; got {a.shape}")
     return a.reshape(n, width)
 
 
@@ -1266,10 +1307,15 @@ def _pack_add(buf, t):
     # goes through _pack, which names what is wrong
     row = _pack_one(buf._field, buf._one_row_sizes, buf._one_row_bound, buf.kind, buf.single, t)
     if row is None:
-        if buf.single:  # _pack reads per-agent lists
+        if not buf.single:
+            row = _pack(buf._field, buf.obs_dims, buf.act_dims, buf.state_dim, buf.kind, t)
+        else:  # _pack reads per-agent lists; its messages then name one agent's fields as the caller gave them
             t = dict(t, obs=[t["obs"]], act=[t["act"]], next_obs=[t["next_obs"]],
                      psi=_one_agent("psi", t["psi"], True, buf.kind), rew=np.reshape(_array("rew", t["rew"]), (-1, 1)))
-        row = _pack(buf._field, buf.obs_dims, buf.act_dims, buf.state_dim, buf.kind, t)
+            try:
+                row = _pack(buf._field, buf.obs_dims, buf.act_dims, buf.state_dim, buf.kind, t)
+            except ValueError as e:
+                raise ValueError(str(e).replace("[0]", "").replace("[.]", "")) from None
     if len(row) > buf.capacity:
         raise ValueError(f"cannot add {len(row)} rows to a buffer of capacity {buf.capacity}")
     return row

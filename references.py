@@ -11,8 +11,7 @@
 Both scripted policies steer with the same proportional-derivative rule, a force towards the target
 of KP times the offset less KD times the velocity, each axis clipped to the task's largest push (KP 8,
 KD 2: the best `assignment` return of KP in {1, 2, 4, 8} by KD in {0, 0.5, 1, 2}, on 100 episodes other
-than the evaluation's; `nearest` does best there at KP 4, KD 0.5, by 0.2). They read only what each agent observes:
-Simple Spread's observation is [own velocity (2), own position (2), each landmark's position relative
+than the evaluation's). They read only what each agent observes: Simple Spread's observation is [own velocity (2), own position (2), each landmark's position relative
 to the agent (2 L), the other agents' (2 (N - 1)), communication].
 """
 

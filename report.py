@@ -45,28 +45,79 @@ RANDOM_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
 REFERENCE_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "reference")
 
 
+# --- where results go: checked when the command line is read, before any work -----------------
+
+def writable_folder(text):
+    """An argparse type: a folder that exists or can be made, and can be written."""
+    if not text:
+        raise argparse.ArgumentTypeError("must name a folder; got ''")
+    if os.path.exists(text) and not os.path.isdir(text):
+        raise argparse.ArgumentTypeError(f"{text} is a file, not a folder")
+    _can_write_under(text)
+    return text
+
+
+def writable_file(text):
+    """An argparse type: a file whose folder exists or can be made, and can be written."""
+    if not text:
+        raise argparse.ArgumentTypeError("must name a file; got ''")
+    if os.path.isdir(text):
+        raise argparse.ArgumentTypeError(f"{text} is a folder; name a file")
+    _can_write_under(os.path.dirname(os.path.abspath(text)))
+    return text
+
+
+def _can_write_under(folder):
+    """ArgumentTypeError unless folder, or its nearest existing ancestor, is a folder a file can be
+    written in (tried: a read-only file system refuses even root)."""
+    import tempfile
+    near = os.path.abspath(folder)
+    while not os.path.exists(near):
+        near = os.path.dirname(near)
+    if not os.path.isdir(near):
+        raise argparse.ArgumentTypeError(f"{folder} lies under {near}, which is a file")
+    try:
+        with tempfile.TemporaryFile(dir=near):
+            pass
+    except OSError as e:
+        raise argparse.ArgumentTypeError(f"{folder} cannot be written ({near}: {e.strerror})") from None
+
+
 # --- runs --------------------------------------------------------------------------------------
 
 def load_runs(runs_dir):
-    """Every run folder under runs_dir (any depth) with config.json and progress.csv."""
+    """Every run folder under runs_dir (any depth) with config.json and progress.csv. A folder whose
+    config.json is not a run's, or whose progress.csv is damaged, is kept with the reason in
+    `damaged`, to be named and set aside."""
     runs = []
     for root, _, files in sorted(os.walk(runs_dir)):
         if "config.json" not in files or "progress.csv" not in files:
             continue
-        with open(os.path.join(root, "config.json")) as f:
-            config = json.load(f)
+        try:
+            with open(os.path.join(root, "config.json")) as f:
+                config = json.load(f)
+            if not isinstance(config, dict) or not {"env", "replay", "seed", "steps"} <= set(config):
+                raise ValueError("it lacks a run's env, replay, seed or steps")
+            name = label(config)
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            runs.append(dict(dir=root, env=None, replay=None, strategy=None, seed=None, steps=0, reached=0, rows=[],
+                             damaged=f"config.json is not a run's ({type(e).__name__}: {e})", algo="masac",
+                             learning_starts=0, zeta_target=None))
+            continue
         with open(os.path.join(root, "progress.csv"), newline="") as f:
             reader = csv.DictReader(f)
             rows = list(reader)
-        damaged = damage(rows, reader.fieldnames or [])
-        runs.append(dict(dir=root, env=config["env"], replay=label(config), strategy=config["replay"],
+            header = reader.fieldnames or []
+        damaged = damage(rows, header) if header else "progress.csv is empty"
+        runs.append(dict(dir=root, env=config["env"], replay=name, strategy=config["replay"],
                          seed=config["seed"], steps=config["steps"], damaged=damaged,
                          reached=int(rows[-1]["step"]) if rows and not damaged else 0,
                          learning_starts=config.get("learning_starts", 0), zeta_target=config.get("zeta_target"),
                          algo=config.get("algo", "masac"), rows=rows))
     if len({r["algo"] for r in runs}) > 1:  # learners side by side: their configurations stay apart
         for r in runs:
-            r["replay"] += f" [{r['algo']}]" if r["algo"] != "masac" else ""
+            if r["replay"] is not None:
+                r["replay"] += f" [{r['algo']}]" if r["algo"] != "masac" else ""
     return runs
 
 
@@ -313,8 +364,8 @@ def table_markdown(runs, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
              "the mean age in steps of the replayed rows over learning rows, mean over seeds. 'landmarks occupied' "
              "(spread, where logged): at the last step of an evaluation episode, as the final return takes "
              "evaluations, mean over seeds.", "",
-             "| task | steps | agents | " + " | ".join(strategies) + " | random play |",
-             "|---|---|---|" + "---|" * (len(strategies) + 1)]
+             "| " + " | ".join(["task", "steps", "agents", *strategies, "random play"]) + " |",
+             "|" + "---|" * (len(strategies) + 4)]
     for (env, budget), by_replay in table.items():
         random = random_reference(env, random_dir)
         cells_ = [cell_text(by_replay[s], env, s) if s in by_replay else "–" for s in strategies]
@@ -351,7 +402,7 @@ def table_markdown(runs, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
     damaged = [r for r in unfinished if r["damaged"]]
     unfinished = [r for r in unfinished if not r["damaged"]]
     if damaged:
-        lines += ["", "Set aside: runs whose progress.csv is damaged: " + ", ".join(
+        lines += ["", "Set aside: runs whose files are damaged: " + ", ".join(
             f"{os.path.basename(r['dir'])} ({r['damaged']})" for r in damaged)]
     if unfinished:
         lines += ["", "Set aside: unfinished runs (steps reached of the budget): " + ", ".join(
@@ -654,7 +705,7 @@ def noise_main(argv):
     p.add_argument("evaluations", nargs="+", metavar="EVAL.json", help="files from python run.py evaluate --out")
     p.add_argument("--seeds-from", required=True, metavar="RUNS_DIR", help="the study whose seed SD to compare with")
     p.add_argument("--block", type=int, default=10, help="episodes in one evaluation of the study (default: 10)")
-    p.add_argument("--out", required=True, metavar="FILE.md", help="a new file for the table")
+    p.add_argument("--out", required=True, type=writable_file, metavar="FILE.md", help="a new file for the table")
     a = p.parse_args(argv)
     if os.path.exists(a.out):
         p.error(f"--out {a.out} exists already; name a new file")
@@ -662,10 +713,17 @@ def noise_main(argv):
         p.error(f"--seeds-from {a.seeds_from}: not a folder")
     if a.block < 2:
         p.error(f"--block must be >= 2; got {a.block}")
-    try:
-        evaluations = [json.load(open(path)) for path in a.evaluations]
-    except (OSError, ValueError) as e:
-        p.error(f"EVAL.json cannot be read ({type(e).__name__}: {e})")
+    evaluations = []
+    for path in a.evaluations:
+        try:
+            with open(path) as f:
+                e = json.load(f)
+            if not isinstance(e, dict) or not {"env", "run_dir", "step", "episodes", "seed"} <= set(e) \
+                    or not {"mean", "std", "returns"} <= set(e.get(AGGREGATION.get(e["env"], ""), {})):
+                raise ValueError("not a file from python run.py evaluate --out")
+        except (OSError, ValueError, TypeError, KeyError) as err:
+            p.error(f"EVAL.json {path} cannot be read ({type(err).__name__}: {err})")
+        evaluations.append(e)
     text = noise_markdown(evaluations, a.seeds_from, a.block)
     write_text(a.out, text)
     print(text, end="")
@@ -686,6 +744,10 @@ def confirm_markdown(runs, ours, primary, secondary, curve, level=LEVEL):
     missing = [n for n in (ours, primary, *secondary) if n not in by_replay]
     if missing:
         raise ValueError(f"--ours, --primary, --secondary: no finished runs of {missing} (present: {sorted(by_replay)})")
+    few = [n for n in (ours, primary, *secondary) if len(by_replay[n]) < 2]
+    if few:
+        raise ValueError(f"--ours, --primary, --secondary: {few} have fewer than 2 finished seeds; Welch's test needs "
+                         "at least 2 a side")
     value = lambda name, key: np.array([s[key] for _, s in sorted(by_replay[name].items())])
     a, b = value(ours, "final"), value(primary, "final")
     p, (low, high) = welch(a, b, level)
@@ -728,13 +790,16 @@ def confirm_main(argv):
     p.add_argument("--primary", required=True, help="the configuration of the primary hypothesis")
     p.add_argument("--secondary", action="append", default=[], help="a configuration for a secondary comparison")
     p.add_argument("--curve", action="store_true", help="also compare ours and primary on the curve mean (secondary)")
-    p.add_argument("--out", required=True, metavar="FILE.md", help="where to write the result")
+    p.add_argument("--out", required=True, type=writable_file, metavar="FILE.md", help="where to write the result")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     a = p.parse_args(argv)
     if not os.path.isdir(a.runs_dir):
         p.error(f"{a.runs_dir}: not a folder")
     if os.path.exists(a.out) and not a.overwrite:
         p.error(f"--out {a.out} exists already: give another, or --overwrite")
+    if a.ours == a.primary or a.ours in a.secondary or a.primary in a.secondary:
+        p.error(f"--ours, --primary and --secondary must name different configurations; got --ours {a.ours!r}, "
+                f"--primary {a.primary!r}, --secondary {a.secondary}")
     try:
         text = confirm_markdown(load_runs(a.runs_dir), a.ours, a.primary, a.secondary, a.curve)
     except ValueError as e:  # runs that do not make the comparison asked for
@@ -783,8 +848,8 @@ def long_markdown(runs, ours, other, budgets, window, rise):
     seeds = "; ".join(f"{n}, seeds {', '.join(str(r['seed']) for r in rs)}" for n, rs in arms.items())
     lines = [f"Where the curves flatten, {env} ({aggregation} over agents), descriptive: {seeds}.", "",
              f"Plateau step: the first step at which the mean over seeds of the {window} evaluations ending "
-             f"there is never exceeded later by more than {rise:g} (none: fewer than {window} evaluations "
-             f"follow it). Return at a budget B: each seed's mean evaluation in [{1 - FINAL_FRACTION:g} B, B], "
+             f"there is exceeded by more than {rise:g} by no later mean of {window} consecutive evaluations "
+             f"(single evaluations may exceed it; none: fewer than {window} evaluations follow it). Return at a budget B: each seed's mean evaluation in [{1 - FINAL_FRACTION:g} B, B], "
              "mean ± std over seeds.", "",
              "| configuration | plateau step | " + " | ".join(f"return at {b // 1000}k" for b in budgets) + " |",
              "|---|---:|" + "---:|" * len(budgets)]
@@ -821,8 +886,12 @@ def plot_long(runs, names, path, window):
             ax.plot(*evaluations(r, aggregation), color=color, alpha=0.15, linewidth=0.8)
         steps, mean = mean_curve(rs, aggregation)
         ax.plot(steps, mean, color=color, linewidth=0.8, alpha=0.7)
-        smooth = np.convolve(mean, np.ones(window) / window, mode="valid")
-        ax.plot(steps[window - 1:], smooth, color=color, linewidth=2.2, label=f"{shown(name)} (n={len(rs)})")
+        if len(mean) >= window:  # np.convolve's "valid" swaps its arguments when the data are shorter
+            smooth = np.convolve(mean, np.ones(window) / window, mode="valid")
+            ax.plot(steps[window - 1:], smooth, color=color, linewidth=2.2, label=f"{shown(name)} (n={len(rs)})")
+        else:
+            ax.plot([], [], color=color, linewidth=2.2, label=f"{shown(name)} (n={len(rs)}; fewer than {window} "
+                    "evaluations: no running mean)")
     ax.set_xlabel("environment steps")
     ax.set_ylabel(f"evaluation return ({aggregation} over agents)")
     draw_references(ax, env, random_reference(env))
@@ -857,7 +926,8 @@ def long_main(argv):
     p.add_argument("--budgets", required=True, help="comma-separated steps, ascending, e.g. 25000,50000,75000,100000")
     p.add_argument("--window", type=int, default=10, help="evaluations in the running mean (default: 10)")
     p.add_argument("--rise", type=float, default=0.5, help="the rise that still counts as rising (default: 0.5)")
-    p.add_argument("--out", required=True, metavar="FILE.md", help="where to write the result; the figure goes "
+    p.add_argument("--out", required=True, type=writable_file, metavar="FILE.md",
+                   help="where to write the result; the figure goes "
                    "beside it as FILE.png")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     a = p.parse_args(argv)
@@ -963,7 +1033,8 @@ def curves_main(argv):
                    help="a peer's runs (peers/benchmarl_spread.py's --out), shown as NAME; repeatable")
     p.add_argument("--budgets", required=True, help="comma-separated steps, ascending")
     p.add_argument("--title", default=None, help="the figure's title")
-    p.add_argument("--out", required=True, metavar="FILE.md", help="the table; the figure goes beside it as FILE.png")
+    p.add_argument("--out", required=True, type=writable_file, metavar="FILE.md",
+                   help="the table; the figure goes beside it as FILE.png")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     a = p.parse_args(argv)
     budgets = budgets_and_out(p, a)
@@ -1046,7 +1117,8 @@ def coordinate_main(argv):
     p.add_argument("--control", required=True, help="the configuration the others change one thing of")
     p.add_argument("--margin", type=float, default=COORDINATION_MARGIN,
                    help=f"how far above the nearest reference a return must be (default: {COORDINATION_MARGIN:g})")
-    p.add_argument("--out", required=True, metavar="FILE.md", help="the table; the curves go beside it as FILE.png")
+    p.add_argument("--out", required=True, type=writable_file, metavar="FILE.md",
+                   help="the table; the curves go beside it as FILE.png")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     a = p.parse_args(argv)
     if not a.out.endswith(".md"):
@@ -1086,7 +1158,7 @@ def main(argv=None):
                                 " An --out folder that holds a report already is kept unless --overwrite.")
     p.error = lambda message: p.exit(2, f"{p.prog}: error: {message}\n")  # one line, no usage dump
     p.add_argument("runs_dir", help="a folder of run folders (searched recursively)")
-    p.add_argument("--out", default=None, help="where to write (default: RUNS_DIR/report)")
+    p.add_argument("--out", default=None, type=writable_folder, help="where to write (default: RUNS_DIR/report)")
     p.add_argument("--final-fraction", type=float, default=FINAL_FRACTION,
                    help=f"the final return is the mean of the evaluations in this last fraction of a run's "
                         f"steps (default: {FINAL_FRACTION})")
@@ -1099,7 +1171,11 @@ def main(argv=None):
         p.error(f"{a.runs_dir}: not a folder")
     if not 0 < a.final_fraction <= 1:
         p.error(f"--final-fraction must be in (0, 1]; got {a.final_fraction}")
+    if not os.path.isdir(a.random):
+        p.error(f"--random {a.random}: not a folder (python run.py random --env TASK writes one)")
     out = a.out or os.path.join(a.runs_dir, "report")
+    if os.path.isfile(os.path.join(out, "config.json")):
+        p.error(f"--out {out} is a run folder; name another folder for the report")
     if a.out and os.path.isfile(os.path.join(out, "table.md")) and not a.overwrite:
         p.error(f"--out {out} holds a report already (it may be a committed result): give another --out, "
                 "or --overwrite")

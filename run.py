@@ -18,6 +18,7 @@ to grid.py, which import nothing from here.
 """
 
 import argparse
+import importlib.util
 import math
 import os
 import signal
@@ -33,20 +34,17 @@ import report
 from envs import OPTION_RANGES, TASKS, make_env
 from pcper import CONSISTENCY_TARGET, CONTROLLERS, INDEXES, STRATEGIES
 from references import POLICIES, SCRIPTED, make_policy
-from training import (ALGOS, COORDINATION, READS, CheckpointError, Run, episode_returns, finished_without_checkpoint,
-                      first_line, learner, read_config, single_run_config, task_env, truncate_csv, unread, write_json)
+from training import (ALGOS, COORDINATION, READS, THREAD_CAP, CheckpointError, Run, check_progress, episode_returns,
+                      first_line, learner, next_action, read_config, single_run_config, task_env, truncate_csv, unread,
+                      write_json)
 
 # what --resume may be given: how far and how the run goes on, never what it is (config.json holds that)
-RESUME_FLAGS = ("--steps", "--stop-at", "--checkpoint-minutes", "--no-progress")
+RESUME_FLAGS = ("--steps", "--stop-at", "--checkpoint-minutes", "--no-progress", "--restart")
 # (--eval-every, --eval-episodes) per task: a run's final return (its evaluations in the last 10 % of
 # the steps) then has a standard error of at most a third of the seed-to-seed SD where that was
 # measured (spread, hopper: results/README.md); the other tasks keep 10 episodes every 5000 steps
 EVALUATION = {"spread": (1000, 100), "multiwalker": (5000, 10), "halfcheetah": (5000, 10), "hopper": (5000, 10),
               "pusher": (5000, 10)}
-# a single run's default torch threads: every core it may use, up to this many. On 2 cores the
-# MASAC update runs 0.64x as long on 2 threads as on 1; by Amdahl's law that leaves 0.46x at 4 and
-# 0.37x at 8: little beyond a few threads at these matrix sizes
-THREAD_CAP = 4
 BUDGETS = {"spread": 400_000, "multiwalker": 300_000, "halfcheetah": 400_000, "hopper": 400_000, "pusher": 300_000}
 
 
@@ -71,17 +69,42 @@ class HelpFormatter(argparse.HelpFormatter):
 def positive(kind):
     def check(text):
         value = kind(text)
-        if not value > 0:
-            raise argparse.ArgumentTypeError(f"must be > 0; got {text}")
+        if not value > 0 or not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"must be {'a finite number ' if kind is float else ''}> 0; got {text}")
+        if kind is int and value > MAX_COUNT:
+            raise argparse.ArgumentTypeError(f"must be at most {MAX_COUNT:.0e} (no run gets that far); got {text}")
         return value
     check.__name__ = kind.__name__
     return check
+
+
+def threads_arg(text):
+    """--threads: a positive number of threads, or auto."""
+    if text == "auto":
+        return text
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    cores = len(os.sched_getaffinity(0))
+    if not 0 < n <= cores:
+        raise argparse.ArgumentTypeError(f"must be auto or a whole number from 1 to the {cores} cores this process "
+                                         f"may use; got {text!r}")
+    return n
+
+
+# the largest count a flag takes (steps, episodes, rows...), and the largest seed: beyond them nothing
+# would finish (1e9 steps is years at the speeds measured here) or a seed overflows NumPy's
+MAX_COUNT = 10 ** 9
+MAX_SEED = 2 ** 31 - 1
 
 
 def non_negative_int(text):
     value = int(text)
     if value < 0:
         raise argparse.ArgumentTypeError(f"must be >= 0; got {text}")
+    if value > MAX_SEED:
+        raise argparse.ArgumentTypeError(f"must be at most {MAX_SEED}; got {text}")
     return value
 
 
@@ -108,7 +131,13 @@ def replay_list(text):
     if unknown or not names:
         raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (choose from {', '.join(STRATEGIES)}, "
                                          "a comma-separated list of them, or 'all')")
+    repeated = sorted({t for t in names if names.count(t) > 1})
+    if repeated:
+        raise argparse.ArgumentTypeError(f"{', '.join(repeated)} is repeated in {text!r}")
     return names
+
+
+MAX_SEEDS = 1000  # a grid's seeds
 
 
 def seed_list(text):
@@ -125,6 +154,8 @@ def seed_list(text):
                                          f"got {text!r}")
     if not seeds or min(seeds) < 0:
         raise argparse.ArgumentTypeError(f"expected at least one seed >= 0; got {text!r}")
+    if len(seeds) > MAX_SEEDS or max(seeds) > MAX_SEED:
+        raise argparse.ArgumentTypeError(f"at most {MAX_SEEDS} seeds, each at most {MAX_SEED}; got {text!r}")
     repeated = sorted({s for s in seeds if seeds.count(s) > 1})
     if repeated:
         raise argparse.ArgumentTypeError(f"seed {', '.join(map(str, repeated))} is repeated in {text!r}")
@@ -165,13 +196,17 @@ def build_parser():
     learner_arguments(a)
     replay_arguments(a)
     a("--device", default="cpu", help="torch device: cpu, or cuda (cuda:N) when present")
-    a("--threads", type=positive(int), default=None,
-      help=f"torch CPU threads (default: a single run every core it may use, at most {THREAD_CAP}; a grid 1 per worker)")
-    a("--runs-dir", default="runs", help="where run folders go")
+    a("--threads", type=threads_arg, default=None,
+      help=f"torch CPU threads, or auto: a single run's default, which measures its updates at 1 and at every "
+           f"core it may use (at most {THREAD_CAP}) and keeps the faster, again every 5000 updates and whenever "
+           "they slow down; a grid's runs default to 1 each")
+    a("--runs-dir", default="runs", type=report.writable_folder, help="where run folders go")
     a("--resume", metavar="RUN_DIR", default=None,
       help="continue the run in RUN_DIR from its checkpoint (or start it over there if it has none); "
            f"only {', '.join(RESUME_FLAGS)} may be given with it")
     a("--stop-at", type=positive(int), default=None, help="stop cleanly after this step, as Ctrl-C would; resumable")
+    a("--restart", action="store_true", help="with --resume: start the run over in its folder (its progress.csv, "
+      "timing.csv and checkpoint are deleted): for a run stopped before its first checkpoint, or damaged logs")
     a("--no-progress", dest="progress", action="store_false", help="no progress bar")
     return p
 
@@ -274,7 +309,7 @@ def check_args(parser, args):
     if args.steps is None:
         args.steps = BUDGETS[args.env]
     if args.threads is None:
-        args.threads = min(len(os.sched_getaffinity(0)), THREAD_CAP)
+        args.threads = "auto"
     every, episodes = EVALUATION[args.env]
     args.eval_every = every if args.eval_every is None else args.eval_every
     args.eval_episodes = episodes if args.eval_episodes is None else args.eval_episodes
@@ -302,6 +337,15 @@ def check_launch(parser, args, argv):
     is_grid = len(args.replay) > 1 or args.seeds is not None
     if args.seeds is not None and "--seed" in given:
         parser.error("--seed and --seeds: give one seed (--seed) or a grid of them (--seeds), not both")
+    if args.restart:
+        parser.error("--restart starts a run over in its folder: it goes with --resume RUN_DIR")
+    if args.ray == "":
+        parser.error("--ray= names no address: give --ray (a local Ray instance) or --ray ADDRESS")
+    if args.ray is not None and is_grid:
+        if importlib.util.find_spec("ray") is None:
+            parser.error("--ray needs Ray, which is not installed: pip install -c constraints.txt \".[ray]\"")
+        if args.ray.startswith("ray://") and importlib.util.find_spec("grpc") is None:
+            parser.error(f"--ray {args.ray}: a ray:// address needs Ray's client: pip install \"ray[client]\"")
     if not is_grid and args.ray:
         parser.error("--ray runs a grid's runs as Ray tasks; a single run has none: give --seeds or several "
                      "--replay strategies, or leave --ray out")
@@ -309,6 +353,8 @@ def check_launch(parser, args, argv):
         parser.error("--workers sets how many of a grid's runs go at once; a single run has one: give --seeds "
                      "or several --replay strategies, or leave --workers out")
     cores = len(os.sched_getaffinity(0))
+    if is_grid and args.threads == "auto":
+        parser.error("--threads auto is for a single run; a grid's runs take 1 thread each, or give a number")
     if is_grid and not args.ray and args.workers * (args.threads or 1) > cores:
         parser.error(f"--workers {args.workers} x --threads {args.threads or 1} is more than the {cores} cores "
                      "this process may use")
@@ -334,6 +380,10 @@ def check_device(parser, device):
 def check_env_options(parser, env, options):
     """--env-option: known keys, each value of its default's type (int where the default is an int)."""
     allowed = TASKS[env]
+    keys = [k for k, _ in options]
+    repeated = sorted({k for k in keys if keys.count(k) > 1})
+    if repeated:
+        parser.error(f"--env-option {', '.join(repeated)} is given more than once; give each option once")
     unknown = {k for k, _ in options} - set(allowed)
     if unknown:
         parser.error(f"--env-option {sorted(unknown)} not known for --env {env}; allowed: {sorted(allowed)}")
@@ -344,6 +394,8 @@ def check_env_options(parser, env, options):
             parser.error(f"--env-option {key}={value}: must be {kinds[-1].__name__} for --env {env} "
                          f"(default {key}={default})")
         low, high = OPTION_RANGES.get(key, (None, None))
+        if isinstance(value, float) and not math.isfinite(value):
+            parser.error(f"--env-option {key}={value}: must be a finite number")
         if (low is not None and value < low) or (high is not None and value > high):
             parser.error(f"--env-option {key}={value}: must be {'in' if high is not None else '>='} "
                          f"{f'[{low}, {high}]' if high is not None else low}")
@@ -380,8 +432,23 @@ def resumed_args(parser, args, argv):
     saved["env_option"] = [tuple(o) for o in saved["env_option"]]
     resumed = argparse.Namespace(**{**saved, "steps": args.steps or saved["steps"], "stop_at": args.stop_at,
                                     "checkpoint_minutes": args.checkpoint_minutes, "progress": args.progress,
-                                    "resume": run_dir, "seeds": None, "workers": 1, "ray": None})
-    check_args(parser, resumed)  # a hand-edited config.json gets the same checks as the command line
+                                    "resume": run_dir, "restart": args.restart, "seeds": None, "workers": 1, "ray": None})
+    # a hand-edited config.json gets the command line's checks, its errors said to come from there
+    from_config = argparse.Namespace(error=lambda message: parser.error(
+        f"--resume {run_dir}: {message} (the run's settings come from its config.json)"))
+    for action in parser._actions:
+        value = saved.get(action.dest)
+        if value is None or action.dest in ("env_option", "steps", "threads") or not (action.type or action.choices):
+            continue
+        try:
+            if action.type is not None:
+                action.type(str(value))
+            if action.choices is not None and value not in action.choices:
+                raise ValueError(f"not one of {list(action.choices)}")
+        except (argparse.ArgumentTypeError, ValueError, TypeError) as e:
+            parser.error(f"--resume {run_dir}: config.json's {action.dest} = {value!r} is not a valid "
+                         f"{action.option_strings[0]} ({e})")
+    check_args(from_config, resumed)
     return resumed, saved
 
 
@@ -411,23 +478,30 @@ def train_run(parser, args, argv):
                 run_dir = f"{base}-{k}"
         run.dir = run_dir
         write_json(os.path.join(run_dir, "config.json"), single_run_config(args))
-    elif os.path.isfile(os.path.join(run_dir, "checkpoint.pt")):
+    else:
         try:
-            run.load()
-        except CheckpointError as e:
-            parser.error(f"--resume {run_dir}: {e}")
-        if args.steps < run.step:
-            parser.error(f"--resume {run_dir}: --steps {args.steps} is below the {run.step} steps the run has made")
-        truncate_csv(os.path.join(run_dir, "progress.csv"), run.step)
-        truncate_csv(os.path.join(run_dir, "timing.csv"), run.step)
-    elif finished_without_checkpoint(run_dir):
-        parser.error(f"--resume {run_dir}: the run finished its {saved['steps']} steps and has no checkpoint.pt "
-                     "to continue from (results are kept without them); start a new run instead")
-    else:  # stopped before its first checkpoint: the same run, from step 0
-        print(f"{run_dir} has no checkpoint: starting the run over there", file=sys.stderr)
-        for name in os.listdir(run_dir):
-            if name in ("progress.csv", "timing.csv", "checkpoint.pt.tmp") or name.startswith("buffer-"):
-                os.remove(os.path.join(run_dir, name))
+            action = "restart" if args.restart else next_action(run_dir, args.steps, resume=True)
+        except ValueError as e:
+            parser.error(f"--resume {e}")
+        if action == "restart" and not args.restart:
+            parser.error(f"--resume {run_dir}: has no checkpoint.pt (the run stopped before its first): give --restart "
+                         "as well to start it over there (its progress.csv and timing.csv are deleted)")
+        if args.restart:  # the same run, from step 0, in its folder
+            print(f"{run_dir}: starting the run over there", file=sys.stderr)
+            for name in os.listdir(run_dir):
+                if name in ("progress.csv", "timing.csv", "checkpoint.pt", "checkpoint.pt.tmp") or name.startswith("buffer-"):
+                    os.remove(os.path.join(run_dir, name))
+        elif not os.path.isfile(os.path.join(run_dir, "checkpoint.pt")):
+            parser.error(f"--resume {run_dir}: the run finished its {saved['steps']} steps and has no checkpoint.pt "
+                         "to continue from (results are kept without them); start a new run instead")
+        else:
+            try:
+                run.load()
+                check_progress(run_dir, run.step, args.log_every, args.eval_every)
+            except CheckpointError as e:
+                parser.error(f"--resume {run_dir}: {e}")
+            truncate_csv(os.path.join(run_dir, "progress.csv"), run.step)
+            truncate_csv(os.path.join(run_dir, "timing.csv"), run.step)
     if args.resume and args.steps != saved["steps"]:  # config.json says what the run is now
         write_json(os.path.join(run_dir, "config.json"), {**saved, "steps": args.steps,
                                                            "env_option": [list(o) for o in saved["env_option"]]})
@@ -442,7 +516,11 @@ def train_run(parser, args, argv):
     progress = None
     if args.progress:
         from tqdm import tqdm
-        progress = tqdm(total=args.steps, initial=run.step, unit="step", dynamic_ncols=True)
+        # no time estimate during the warm-up, whose steps are many times faster than learning ones;
+        # after it, the rate and the estimate are the learning steps' average (the clock restarts)
+        warm_up = "{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}, warm-up{postfix}]"
+        progress = tqdm(total=args.steps, initial=run.step, unit="step", dynamic_ncols=True, smoothing=0,
+                        bar_format=warm_up if run.step < args.learning_starts else None)
     try:
         run.train(progress)
     finally:
@@ -454,6 +532,8 @@ def train_run(parser, args, argv):
         why = f" ({run.stop_requested})" if run.stop_requested else ""
         print(f"stopped at step {run.step}{why}, checkpoint written; continue with: "
               f"python run.py --resume {run_dir}", file=sys.stderr)
+        if run.stop_requested:  # as shells expect of a program a signal stopped: 128 + its number
+            raise SystemExit(128 + signal.Signals[run.stop_requested].value)
     else:
         _, mean, total, measured = run.last_eval
         occupied = f", {measured[COORDINATION.index('occupied')]:.2f} landmarks occupied" if measured else ""
@@ -515,7 +595,7 @@ def run_grid(parser, args, argv):
         args.threads = 1
     try:
         jobs = grid.pending(grid_runs(parser, args, argv))
-    except ValueError as e:  # a finished run without its checkpoint, asked to go further
+    except ValueError as e:  # an earlier folder that cannot reach the budget (training.next_action)
         parser.error(str(e))
     where = f"on Ray ({args.ray})" if args.ray else f"{args.workers} at a time"
     print(f"grid: {len(jobs)} run(s) to do, {where}", file=sys.stderr)
@@ -556,7 +636,8 @@ def random_play(argv):
                    "nearest landmark, or to the landmark a central matching gives it (references.py)")
     p.add_argument("--episodes", type=positive(int), default=200, help="episodes (default: 200)")
     p.add_argument("--seed", type=non_negative_int, default=0, help="the evaluation seed and the actions' (default: 0)")
-    p.add_argument("--out", default=None, help="the folder for the file (default: results/random for --policy "
+    p.add_argument("--out", default=None, type=report.writable_folder,
+                   help="the folder for the file (default: results/random for --policy "
                    "random, results/reference otherwise)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing file")
     a = p.parse_args(argv)
@@ -614,7 +695,8 @@ def evaluate_run(argv):
     p.add_argument("--episodes", type=positive(int), default=100, help="evaluation episodes")
     p.add_argument("--seed", type=non_negative_int, default=None,
                    help="the evaluation episodes' seed (default: the run's, i.e. the episodes it was evaluated on)")
-    p.add_argument("--out", default=None, metavar="FILE.json", help="also write the figures to this new file")
+    p.add_argument("--out", default=None, type=report.writable_file, metavar="FILE.json",
+                   help="also write the figures to this new file")
     a = p.parse_args(argv)
     config_path, checkpoint = (os.path.join(a.run_dir, name) for name in ("config.json", "checkpoint.pt"))
     if not os.path.isfile(config_path):

@@ -153,7 +153,8 @@ def block_means(returns, block):
 
 def plateau_step(steps, values, window, rise):
     """Where a learning curve stops rising: the first step s at which the mean of the `window`
-    evaluations ending at s is never exceeded later by more than `rise`. steps (k,) ascending,
+    evaluations ending at s is exceeded by more than `rise` by no later mean of `window` consecutive
+    evaluations (single evaluations may exceed it). steps (k,) ascending,
     values (k,) (a mean over seeds, say). None when fewer than `window` evaluations follow that
     step: the curve may still be rising at the end of the run, and the budget cannot tell."""
     values = np.asarray(values, float)

@@ -35,3 +35,36 @@ def test_an_existing_out_is_refused_in_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert e.value.code == 2 and "exists already" in err and len(err.strip().splitlines()) == 1
     assert out.read_text() == "kept"
+
+
+def test_a_pcper_py_beside_the_example_is_the_one_it_uses(tmp_path):
+    import shutil
+    import subprocess
+    import sys
+    (tmp_path / "pcper.py").write_text("raise ImportError('the parent folder copy')\n")
+    (tmp_path / "x").mkdir()
+    shutil.copy(os.path.join(HERE, "examples", "sac_pendulum.py"), tmp_path / "x")
+    (tmp_path / "x" / "pcper.py").write_text("raise ImportError('the copy beside the script')\n")
+    out = subprocess.run([sys.executable, str(tmp_path / "x" / "sac_pendulum.py"), "--help"], capture_output=True,
+                         text=True, timeout=120)
+    assert "the copy beside the script" in out.stderr  # not the parent folder's, and not the repository's
+
+
+def test_the_installed_package_imports_every_module_outside_the_repository(tmp_path):
+    import re
+    import subprocess
+    import sys
+    wheels, site = tmp_path / "wheels", tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(wheels),
+                    HERE], check=True, timeout=600, capture_output=True)
+    (wheel,) = wheels.glob("*.whl")
+    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(site), str(wheel)],
+                   check=True, timeout=600, capture_output=True)
+    listed = re.search(r"py-modules = \[(.*?)\]", open(os.path.join(HERE, "pyproject.toml")).read()).group(1)
+    modules = [m.strip().strip('"') for m in listed.split(",")]
+    expected = {f[:-3] for f in os.listdir(HERE) if f.endswith(".py") and not f.startswith("test_")} - {"bench"}
+    assert set(modules) == expected
+    env = {**os.environ, "PYTHONPATH": str(site)}
+    code = "import " + ", ".join(modules) + "; import run; print(run.__file__)"
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip().startswith(str(site)), out.stderr

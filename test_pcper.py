@@ -552,7 +552,7 @@ def test_checkpoint_size_follows_rows_stored_not_capacity(tmp_path):
     sizes = [os.path.getsize(tmp_path / f"{c}.npz") for c in (200, 5_000_000)]
     assert sizes[1] < 1.2 * sizes[0] < 100_000  # the capacity's 48 MB of block sums are not written
     loaded = ReplayBuffer.load(tmp_path / "5000000.npz")
-    for a, b in ((huge.index._bucket_mass, loaded.index._bucket_mass), (huge.index._block_min, loaded.index._block_min),
+    for a, b in ((huge.index._bucket_cum, loaded.index._bucket_cum), (huge.index._block_min, loaded.index._block_min),
                  *zip(huge.index._mass, loaded.index._mass)):
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(huge.sample(64).idx, loaded.sample(64).idx)
@@ -791,9 +791,9 @@ class BufferMachine(RuleBasedStateMachine):
         assert len(buf) == n
         np.testing.assert_array_equal(buf.index._count, np.bincount(buf.index.bucket[:cap], minlength=buf.index._empty + 1))
         rows = np.arange(n)
-        mass = np.zeros_like(buf.index._bucket_mass)
+        mass = np.zeros_like(buf.index._bucket_cum)
         np.add.at(mass, (rows // pcper.FAN, expected_bucket), priority)
-        np.testing.assert_allclose(buf.index._bucket_mass, mass, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(buf.index._bucket_cum, np.cumsum(mass, axis=1), rtol=1e-9, atol=1e-9)
         inside = expected_bucket <= buf.index._window_level
         window_mass = np.zeros_like(buf.index._mass[0])
         np.add.at(window_mass, rows[inside] // pcper.FAN, priority[inside])
@@ -830,6 +830,7 @@ class FlatAgainstLadder(RuleBasedStateMachine):
                 frac=st.sampled_from([0.05, 0.3, 1.0]))
     def start(self, strategy, per_weights, min_window, clamp, seed, controller, steps, frac):
         self.rng = np.random.default_rng(seed)
+        controller = controller if pcper.STRATEGIES[strategy]["windowed"] else "paper"  # per has no window to move
         make = lambda index: ReplayBuffer([3, 2], [1, 1], 2, 150, kind="deterministic", strategy=strategy,
                                           beta0=0.4 if per_weights else None, min_window=min_window,
                                           clamp_zeta=clamp, refresh_rows=20, refresh_every=1, median_rows=1000,
@@ -1177,3 +1178,62 @@ def test_one_transition_packs_as_the_general_path_does(kind, obs_dims, act_dims,
 
 def pack_one(buf, t):
     return pcper._pack_one(buf._field, buf._one_row_sizes, buf._one_row_bound, buf.kind, buf.single, t)
+
+
+def test_one_agents_psi_new_of_the_wrong_shape_is_refused():
+    buf = ReplayBuffer(3, 2, None, 50, strategy="pcper", seed=0)
+    for _ in range(20):
+        buf.add(np.zeros(3, np.float32), np.zeros(2, np.float32), 0.0, np.zeros(3, np.float32),
+                psi=dict(mean=np.zeros(2), log_std=np.zeros(2), u=np.zeros(2)))
+    batch = buf.sample(8)
+    for shape in [(8,), (8, 1), (1, 2), (8, 2, 1)]:  # (8, 2) is right; these would broadcast or misalign
+        with pytest.raises(ValueError, match="psi_new"):
+            buf.update(batch.idx, td_error=np.ones(8), psi_new=dict(mean=np.zeros(shape), log_std=np.zeros(shape)))
+
+
+def test_the_median_of_a_large_buffer_leaves_the_cached_drift_as_it_was():
+    drift = np.random.default_rng(0).random(50_000).astype(np.float32)
+    before = drift.copy()
+    pcper.median_drift(drift, 4096, np.random.default_rng(1))
+    np.testing.assert_array_equal(drift, before)
+
+
+def test_every_method_can_be_called_for_every_strategy():
+    for strategy in pcper.STRATEGIES:
+        buf = ReplayBuffer(3, 1, None, 50, strategy=strategy, seed=0)
+        for _ in range(20):
+            buf.add(np.zeros(3, np.float32), np.zeros(1, np.float32), 0.0, np.zeros(3, np.float32),
+                    psi=dict(mean=np.zeros(1), log_std=np.zeros(1), u=np.zeros(1)))
+        buf.update_radius()
+        batch = buf.sample(8)
+        psi_new = dict(mean=np.full((8, 1), 0.5), log_std=np.zeros((8, 1)))
+        consistent = buf.consistent(batch.idx, psi_new)
+        assert consistent.shape == (8,) and consistent.dtype == bool
+        if not buf.windowed:
+            assert consistent.all()  # no window: every row is replayed
+
+
+def test_a_controller_without_a_window_is_refused():
+    with pytest.raises(ValueError, match="controller='quantile' moves a consistency window"):
+        ReplayBuffer(3, 1, None, 50, strategy="per", controller="quantile")
+
+
+def test_loading_a_file_that_is_not_a_buffer_names_it(tmp_path):
+    for name, data in (("garbage.npz", b"\x00\x01not a zip"), ("foreign.npz", None)):
+        path = tmp_path / name
+        if data is None:
+            np.savez(path, x=np.zeros(3))
+        else:
+            path.write_bytes(data)
+        with pytest.raises(ValueError, match=f"{name} is not a buffer written by ReplayBuffer.save"):
+            ReplayBuffer.load(str(path))
+
+
+def test_one_agents_shape_errors_name_the_fields_as_given():
+    buf = ReplayBuffer(3, 1, None, 10)
+    good = dict(obs=np.zeros(3), act=np.zeros(1), rew=0.0, next_obs=np.zeros(3),
+                psi=dict(mean=np.zeros(1), log_std=np.zeros(1), u=np.zeros(1)))
+    with pytest.raises(ValueError, match=r"^obs must have shape \(3,\) for one row; got \(4,\)$"):
+        buf.add(**dict(good, obs=np.zeros(4)))
+    with pytest.raises(ValueError, match=r"^psi\['mean'\] must have shape \(1,\) for one row; got \(2,\)$"):
+        buf.add(**dict(good, psi=dict(good["psi"], mean=np.zeros(2))))

@@ -550,3 +550,39 @@ def test_the_coordination_rule_needs_both_the_return_and_the_landmarks(tmp_path,
         run.main(["report", "coordinate", str(runs), "--control", "per", "--out", str(tmp_path / "x.md")])
     err = capsys.readouterr().err
     assert e.value.code == 2 and "--control: no finished spread runs of 'per'" in err and not (tmp_path / "x.md").exists()
+
+
+def test_h1_is_judged_at_its_own_p(tmp_path):
+    for seed in range(6):  # a difference of 1.3 over the same spread: Welch p = 0.037, between 0.025 and 0.05
+        fake_run(tmp_path, "spread", "pcper", seed, [-30, -15 - 0.5 * seed])
+        fake_run(tmp_path, "spread", "per", seed, [-30, -16.3 - 0.5 * seed])
+    text = report.confirm_markdown(report.load_runs(tmp_path), "pcper", "per", [], curve=False)
+    assert "p = 0.0369 (two-sided, alone): better" in text
+
+
+def test_the_mean_curve_stops_where_the_shortest_seed_does(tmp_path):
+    fake_run(tmp_path, "spread", "per", 0, [-20, -18, -16])
+    fake_run(tmp_path, "spread", "per", 1, [-22, -20, -18, -10, -10])
+    steps, mean = report.mean_curve(report.load_runs(tmp_path), "mean")
+    assert steps.tolist() == [100, 200, 300] and mean.tolist() == [-21.0, -19.0, -17.0]
+
+
+def test_noise_compares_with_the_seed_sd_of_the_longest_budget(tmp_path):
+    study = tmp_path / "study"
+    for seed, (short, long) in enumerate([(-10, -20), (-14, -21), (-18, -22)]):  # seed SDs 4 and 1
+        fake_run(study, "spread", "per", seed, [short] * 2)
+        fake_run(study, "spread", "per", seed, [long] * 3, name=f"long{seed}")
+    e = dict(env="spread", run_dir="x", step=300, episodes=20, seed=0,
+             mean=dict(mean=1.0, std=1.0, returns=[0.0] * 10 + [2.0] * 10))
+    row = [line for line in report.noise_markdown([e], str(study)).splitlines() if line.startswith("| `x`")][0]
+    assert "| 1.00 (2) |" in row  # the 300-step runs' seed SD, 1, with 2 degrees of freedom
+
+
+def test_report_long_with_fewer_evaluations_than_its_window_draws_no_running_mean(tmp_path, capsys):
+    for seed in range(2):
+        fake_run(tmp_path / "runs", "spread", "per", seed, [-20, -18, -17])
+        fake_run(tmp_path / "runs", "spread", "pcper", seed, [-21, -19, -16])
+    out = tmp_path / "long.md"
+    run.main(["report", "long", str(tmp_path / "runs"), "--ours", "pcper", "--other", "per", "--budgets", "300",
+              "--out", str(out)])
+    assert "| pcper | none |" in out.read_text() and (tmp_path / "long.png").exists()

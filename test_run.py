@@ -139,7 +139,7 @@ def test_ctrl_c_leaves_loadable_checkpoint_and_readable_csv(tmp_path):
     time.sleep(1.0)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 0, err
+    assert proc.returncode == 130, err  # 128 + SIGINT, as shells expect: a script can tell it from a finished run
     assert "stopped at step" in err and "Traceback" not in err
     (run_dir,) = tmp_path.glob("*__*")
     stopped = rows(run_dir)
@@ -282,7 +282,7 @@ def test_sigterm_stops_with_checkpoint_and_resumes_exactly(tmp_path, uninterrupt
     run_dir = wait_for(tmp_path, "*/progress.csv")
     child.send_signal(signal.SIGTERM)
     _, err = child.communicate(timeout=120)
-    assert child.returncode == 0, err
+    assert child.returncode == 128 + signal.SIGTERM, err
     assert "(SIGTERM)" in err and f"--resume {run_dir}" in err and "Traceback" not in err
     stopped = torch_step(run_dir)
     assert 0 < stopped < 2000 and stopped % 100, "test design: SIGTERM should land between checkpoints"
@@ -302,19 +302,23 @@ def test_kill_9_loses_at_most_the_checkpoint_interval_and_resumes_exactly(tmp_pa
     assert open(os.path.join(run_dir, "progress.csv"), "rb").read() == uninterrupted
 
 
-def test_folder_without_checkpoint_starts_over_there(tmp_path, uninterrupted, capsys):
+def test_folder_without_checkpoint_starts_over_only_when_told(tmp_path, uninterrupted, capsys):
     run_dir = train(tmp_path, *LONG, "--stop-at", "130")  # then lose the checkpoint: killed before it
     for name in os.listdir(run_dir):
         if name == "checkpoint.pt" or name.startswith("buffer-"):
             os.remove(os.path.join(run_dir, name))
-    assert os.path.exists(os.path.join(run_dir, "progress.csv"))
-    run.main(["--resume", run_dir, "--no-progress"])
-    assert "has no checkpoint: starting the run over there" in capsys.readouterr().err
+    before = open(os.path.join(run_dir, "progress.csv"), "rb").read()
+    capsys.readouterr()
+    assert "give --restart" in fails(capsys, ["--resume", run_dir, "--no-progress"])
+    assert open(os.path.join(run_dir, "progress.csv"), "rb").read() == before  # nothing lost
+    run.main(["--resume", run_dir, "--restart", "--no-progress"])
+    assert "starting the run over there" in capsys.readouterr().err
     assert open(os.path.join(run_dir, "progress.csv"), "rb").read() == uninterrupted
+    assert "--restart starts a run over" in fails(capsys, [*TINY, "--runs-dir", str(tmp_path), "--restart"])
 
 
 def torch_step(run_dir):
-    return grid.checkpoint_step(str(run_dir))
+    return training.checkpoint_step(str(run_dir))
 
 
 def test_a_line_cut_short_by_a_kill_is_dropped_on_resume(tmp_path):
@@ -348,7 +352,7 @@ def fails(capsys, argv):
     (["--device", "gpu"], "--device must be cpu, cuda or cuda:N; got 'gpu'"),
     (["--device", "quantum"], "--device must be cpu, cuda or cuda:N"),
     (["--env-option", "N=abc"], "--env-option N=abc: must be int"),
-    (["--env-option", "N=0"], "--env-option N=0: must be >= 1"),
+    (["--env-option", "N=0"], "--env-option N=0: must be in [1, 100]"),
     (["--env-option", "local_ratio=2"], "must be in [0, 1]"),
     (["--learning-starts", "5", "--batch-size", "16"], "--learning-starts 5 is below --batch-size 16"),
     (["--gamma", "2"], "--gamma must be in (0, 1]"),
@@ -357,6 +361,20 @@ def fails(capsys, argv):
     (["--steps", "100", "--learning-starts", "500"], "--steps 100 is not above --learning-starts 500"),
     (["--per-alpha", "8"], "underflow float32"),
     (["--window-frac", "2"], "--window-frac must be in (0, 1]"),
+    (["--lr", "inf"], "argument --learning-rate/--lr: must be a finite number > 0; got inf"),
+    (["--replay", "refer", "--refer-a", "nan"], "argument --refer-a: must be a finite number > 0; got nan"),
+    (["--seed", "99999999999999999999"], "argument --seed: must be at most 2147483647"),
+    (["--steps", "99999999999999999999"], "argument --steps/--total-timesteps: must be at most 1e+09"),
+    (["--seeds", "1000000"], "argument --seeds: at most 1000 seeds"),
+    (["--threads", "1000"], "argument --threads: must be auto or a whole number from 1 to the"),
+    (["--env-option", "N=4", "--env-option", "N=5"], "--env-option N is given more than once"),
+    (["--env-option", "N=1000000"], "--env-option N=1000000: must be in [1, 100]"),
+    (["--env", "multiwalker", "--env-option", "n_walkers=1000"], "--env-option n_walkers=1000: must be in [1, 100]"),
+    (["--replay", "uniform,uniform"], "argument --replay: uniform is repeated"),
+    (["--hidden", "100000000"], "--hidden 100000000: the networks would need about"),
+    (["--buffer-size", "900000000"], "--buffer-size 900000000: a full buffer would need about"),
+    (["--ray=", "--seeds", "2"], "--ray= names no address"),
+    (["--threads", "auto", "--seeds", "2"], "--threads auto is for a single run"),
 ])
 def test_bad_settings_leave_no_run_folder(tmp_path, capsys, flags, message):
     err = fails(capsys, ["--runs-dir", str(tmp_path / "runs"), "--no-progress", *flags])
@@ -378,6 +396,13 @@ def finished(tmp_path_factory):
     (None, ["--steps", "100"], "--steps 100 is below the 120 steps the run has made"),
     (None, ["--replay", "uniform", "--seed", "9"], "--resume: --replay, --seed would change the run"),
     ("config-keys", [], "config.json lacks settings ['batch_size']"),
+    ("progress-missing", [], "progress.csv is missing, but the checkpoint is at step 120"),
+    ("progress-garbage", [], "progress.csv is damaged"),
+    ("progress-truncated", [], "progress.csv ends at step 50, but the checkpoint is at step 120"),
+    ("config-gamma", [], "--gamma must be in (0, 1]; got 5 (the run's settings come from its config.json)"),
+    ("config-hidden", [], "config.json's hidden = 'big' is not a valid --hidden"),
+    (None, ["--steps", "30"], "--steps 30 is not above --learning-starts 40: the run would never train (the run's "
+                              "settings come from its config.json)"),
 ])
 def test_bad_resume_is_one_line_and_changes_nothing(tmp_path, capsys, finished, damage, flags, message):
     import shutil
@@ -399,6 +424,17 @@ def test_bad_resume_is_one_line_and_changes_nothing(tmp_path, capsys, finished, 
         (run_dir / "buffer-120.npz").write_bytes(data[:len(data) // 2])
     elif damage == "no-buffer":
         os.remove(run_dir / "buffer-120.npz")
+    elif damage == "progress-missing":
+        os.remove(run_dir / "progress.csv")
+    elif damage == "progress-garbage":
+        (run_dir / "progress.csv").write_text("\x00\x01 garbage\nmore,garbage\n")
+    elif damage == "progress-truncated":
+        lines = (run_dir / "progress.csv").read_text().splitlines(keepends=True)
+        (run_dir / "progress.csv").write_text("".join(lines[:2]))  # the header and the row at 50
+    elif damage in ("config-gamma", "config-hidden"):
+        config = json.loads((run_dir / "config.json").read_text())
+        config.update(gamma=5) if damage == "config-gamma" else config.update(hidden="big")
+        (run_dir / "config.json").write_text(json.dumps(config))
     before = {p.name: p.read_bytes() for p in run_dir.iterdir()}
     assert message in fails(capsys, ["--resume", str(run_dir), "--no-progress", *flags])
     assert {p.name: p.read_bytes() for p in run_dir.iterdir()} == before
@@ -434,7 +470,7 @@ def test_sigterm_to_a_grid_stops_every_worker_with_a_checkpoint(tmp_path):
     assert parent.returncode == 1 and "grid: stopped" in err and "Traceback" not in err, err
     folders = list(tmp_path.glob("spread__*"))
     assert len(folders) == 2  # the third run never started
-    assert all(0 < grid.checkpoint_step(str(f)) < 100000 for f in folders)
+    assert all(0 < training.checkpoint_step(str(f)) < 100000 for f in folders)
 
 
 # --- python run.py evaluate ---------------------------------------------------------------------
@@ -571,13 +607,60 @@ def test_every_committed_config_can_be_matched_by_a_grid():
 
 # --- threads ------------------------------------------------------------------------------------
 
-def test_a_lone_run_takes_the_cores_and_a_grids_workers_one_thread(tmp_path):
+def test_a_lone_run_chooses_its_threads_and_a_grids_workers_take_one(tmp_path):
     defaults = run.strip_flags(TINY, ["--threads"])
     lone = run.main([*defaults, "--runs-dir", str(tmp_path / "lone"), "--steps", "60"])
-    expected = min(len(os.sched_getaffinity(0)), run.THREAD_CAP)
-    assert json.loads(open(os.path.join(lone, "config.json")).read())["threads"] == expected
+    assert json.loads(open(os.path.join(lone, "config.json")).read())["threads"] == "auto"
+    assert {r["threads"] for r in rows(lone, "timing.csv")} <= {"1", str(training.auto_threads())}
     run.main([*defaults, "--runs-dir", str(tmp_path / "grid"), "--steps", "60", "--replay", "uniform", "--seeds", "2"])
     assert [json.loads(p.read_text())["threads"] for p in (tmp_path / "grid").glob("*/config.json")] == [1, 1]
+
+
+def test_the_chooser_keeps_the_faster_count_and_tries_again_when_it_slows():
+    chooser = training.ThreadChooser(2, period=1000, trial=4, block=2, probe_every=10, probe=2)
+    # the trial: blocks of 2 updates at 1, 2, 1, 2 threads
+    assert [chooser.count(k) for k in range(8)] == [1, 1, 2, 2, 1, 1, 2, 2]
+    for k in range(8):  # a busy machine: two threads are five times slower
+        chooser.record(k, 1.0 if chooser.count(k) == 1 else 5.0)
+    assert chooser.chosen == 1 and chooser.count(8) == 1
+    # kept at one thread, 2 updates probe two threads after 10, then 20, 40 (each probe slower)
+    probes = []
+    for k in range(8, 90):
+        probes += [k] if chooser.count(k) == 2 else []
+        chooser.record(k, 1.0 if chooser.count(k) == 1 else 5.0)
+    assert probes == [18, 19, 40, 41, 82, 83] and chooser.trial_start == 0 and chooser.chosen == 1
+    k = 90
+    while chooser.count(k) == 1:  # the machine quietens: the next probe is faster, and a trial follows it
+        chooser.record(k, 1.0)
+        k += 1
+    for k in range(k, k + 2):
+        chooser.record(k, 0.6)
+    assert chooser.trial_start == k + 1
+    for k in range(k + 1, k + 9):
+        chooser.record(k, 1.0 if chooser.count(k) == 1 else 0.6)
+    assert chooser.chosen == 2 and chooser.count(k + 1) == 2
+    for k in range(k + 1, k + 5):  # and then the other core fills up: the kept count's updates slow down
+        chooser.record(k, 3.0)
+    assert chooser.trial_start == k + 1 and chooser.count(k + 1) == 1
+    single = training.ThreadChooser(1)
+    assert single.count(0) == 1 and single.chosen == 1
+
+
+@pytest.mark.skipif(training.auto_threads() < 2, reason="needs two cores to choose between")
+def test_a_slow_many_thread_update_makes_auto_drop_to_one_thread(tmp_path, monkeypatch):
+    import torch
+    learn = training.Run.learn
+
+    def slow_when_threaded(self):  # the busy machine's symptom: many threads far slower than one
+        learn(self)
+        if torch.get_num_threads() > 1:
+            time.sleep(0.02)
+    monkeypatch.setattr(training.Run, "learn", slow_when_threaded)
+    flags = run.strip_flags(TINY, ["--threads"])
+    auto = run.main([*flags, "--runs-dir", str(tmp_path / "a"), "--steps", "100", "--log-every", "20"])
+    assert [r["threads"] for r in rows(auto, "timing.csv")][-2:] == ["1", "1"]
+    one = run.main([*TINY, "--runs-dir", str(tmp_path / "b"), "--steps", "100", "--log-every", "20"])
+    assert open(os.path.join(auto, "progress.csv")).read() == open(os.path.join(one, "progress.csv")).read()
 
 
 def test_workers_times_threads_above_the_cores_is_refused(tmp_path, capsys):
@@ -608,3 +691,82 @@ def test_the_modules_import_one_way():
             return path[path.index(node):] + [node]
         return next((c for nxt in sorted(graph[node]) if (c := cycle(nxt, path + [node]))), None)
     assert [cycle(n, []) for n in sorted(names)] == [None] * len(names)
+
+
+def test_evaluation_runs_on_one_thread_and_training_gets_its_threads_back():
+    import torch
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        with training.one_thread():
+            assert torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_a_grid_resumes_with_its_own_launch_flags():
+    import types
+    args = types.SimpleNamespace(steps=300, checkpoint_minutes=2.5, stop_at=250, progress=False)
+    assert grid.resume_job("runs/x", args) == ["--resume", "runs/x", "--steps", "300", "--checkpoint-minutes", "2.5",
+                                               "--stop-at", "250", "--no-progress"]
+
+
+def test_a_grid_continues_the_oldest_folder_of_its_experiment(tmp_path):
+    import shutil
+    import types
+    first = train(tmp_path, "--steps", "100", "--stop-at", "50")
+    config = training.read_config(os.path.join(first, "config.json"))
+    older, newer = (os.path.join(tmp_path, f"spread__pcper__0__2026120{d}-000000") for d in (1, 2))
+    shutil.copytree(first, newer)
+    os.rename(first, older)
+    assert grid.find_run(types.SimpleNamespace(**config)) == older
+
+
+def test_complete_means_the_runs_own_budget(tmp_path, capsys):
+    interrupted = train(tmp_path, "--steps", "200", "--stop-at", "150")
+    assert training.run_state(interrupted) == (200, 150, True)
+    with pytest.raises(ValueError, match="--steps 100 is below the 150 steps the run has made .of its 200."):
+        training.next_action(interrupted, 100)
+    assert training.next_action(interrupted, 200) == "resume" and training.next_action(interrupted, 150) == "resume"
+    capsys.readouterr()
+    message = fails(capsys, [*TINY, "--runs-dir", str(tmp_path), "--steps", "100", "--seeds", "1"])  # seed 0
+    assert "--steps 100 is below the 150 steps the run has made (of its 200)" in message
+    assert "--steps 100 is below the 150" in fails(capsys, ["--resume", interrupted, "--steps", "100"])
+    finished = train(tmp_path / "done", "--steps", "100")
+    assert training.next_action(finished, 100) == "done" and training.next_action(finished, 60) == "done"
+    with pytest.raises(ValueError, match="--steps 60 is below the 100 steps"):  # --resume never shortens a run
+        training.next_action(finished, 60, resume=True)
+    os.remove(os.path.join(finished, "checkpoint.pt"))  # as results are kept
+    assert training.next_action(finished, 100) == "done"
+    with pytest.raises(ValueError, match="has no checkpoint.pt to continue from"):
+        training.next_action(finished, 200)
+
+
+@pytest.mark.parametrize("command", [["--steps", "60"], ["random", "--env", "spread", "--episodes", "2"],
+                                     ["report", "RUNS"]], ids=["runs-dir", "random", "report"])
+@pytest.mark.parametrize("where", ["", "under-a-file"])
+def test_a_folder_that_cannot_be_written_is_refused_before_any_work(tmp_path, capsys, finished, command, where):
+    (tmp_path / "file").write_text("x")
+    target = "" if not where else str(tmp_path / "file" / "out")
+    flag = "--runs-dir" if command[0] == "--steps" else "--out"
+    argv = [*TINY, *command] if command[0] == "--steps" else [c if c != "RUNS" else os.path.dirname(finished)
+                                                              for c in command]
+    err = fails(capsys, [*argv, flag, target])
+    assert f"argument {flag}" in err and ("must name a folder" in err if not where else "which is a file" in err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+
+
+def test_evaluate_refuses_an_unwritable_out_before_its_episodes(tmp_path, capsys, finished, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(run, "episode_returns", lambda *a: pytest.fail("episodes ran before --out was checked"))
+    (tmp_path / "file").write_text("x")
+    for out, message in (("", "must name a file"), (str(tmp_path / "file" / "e.json"), "which is a file"),
+                         (str(tmp_path), "is a folder; name a file")):
+        assert message in fails(capsys, ["evaluate", finished, "--out", out])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]  # no stray .tmp
+
+
+def test_report_out_naming_a_run_folder_is_refused(capsys, finished):
+    assert "is a run folder" in fails(capsys, ["report", os.path.dirname(finished), "--out", finished])
+    assert "--random /nowhere: not a folder" in fails(capsys, ["report", os.path.dirname(finished), "--random", "/nowhere"])

@@ -108,3 +108,20 @@ def test_plateau_step_on_curves_whose_flat_point_is_known():
     dip = np.concatenate([np.linspace(0, -5, 20), np.linspace(-5, 2, 20), np.full(60, 2.0)])
     assert stats.plateau_step(steps, dip, 10, 0.5) > 40_000
     assert stats.plateau_step(steps[:5], ramp[:5], 10, 0.5) is None  # fewer evaluations than the window
+
+
+def test_a_plateau_with_exactly_a_window_of_evaluations_after_it_counts():
+    steps = np.arange(1, 21) * 1000
+    assert stats.plateau_step(steps, np.zeros(20), 10, 0.5) == 10_000  # smooth[0]; evaluations 10..19 follow it
+
+
+def test_no_rise_allowed_means_a_rising_curve_never_plateaus():
+    steps = np.arange(1, 101) * 1000
+    assert stats.plateau_step(steps, np.arange(100) * 0.01, 10, 0.0) is None
+
+
+def test_welch_power_with_unequal_groups_matches_simulated_rejections():
+    rng = np.random.default_rng(6)
+    a, b = rng.normal(1.5, 1.0, (20_000, 3)), rng.normal(0.0, 1.0, (20_000, 8))
+    rejected = (sp.ttest_ind(a, b, axis=1, equal_var=False).pvalue < 0.05).mean()
+    assert stats.welch_power(1.5, 1.0, 3, 8) == pytest.approx(rejected, abs=0.05)

@@ -26,6 +26,9 @@ from pcper import STRATEGIES, ReplayBuffer
 
 # the learners, and the drift kind of the snapshot each stores: KL for MASAC's Gaussians, L2 for MATD3
 ALGOS = {"masac": "gaussian", "matd3": "deterministic"}
+# the most threads a lone run tries: on 2 cores the MASAC update runs 0.64x as long on 2 threads as
+# on 1; by Amdahl's law that leaves 0.46x at 4 and 0.37x at 8: little beyond a few at these sizes
+THREAD_CAP = 4
 # settings added after runs were recorded, with the value every earlier run had
 LATER_SETTINGS = dict(algo="masac", drift="gaussian", explore_std=0.1, target_std=0.2, target_clip=0.5,
                       policy_delay=2, actor_lr=None, critic_layernorm=False, shared_actor=False)
@@ -83,6 +86,25 @@ def evaluate(learner, env, seed, episodes):
     return float(totals.mean()), float(totals.sum()), None if measured is None else tuple(measured.mean(axis=0).tolist())
 
 
+def check_memory(args, e):
+    """ValueError, naming the flag, if the networks or a full buffer would not fit in this machine's
+    memory. The buffer's arrays are allocated lazily, so an oversized one fails only once it fills."""
+    memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    n, obs, act, state, h = e.n_agents, sum(e.obs_dims), sum(e.act_dims), e.state_dim, args.hidden
+    # float32 parameters, their gradients, Adam's two moments and the critics' targets: about 5 copies
+    weights = n * (max(e.obs_dims) * h + h * h + 2 * max(e.act_dims) * h) + 2 * n * ((state + act) * h + h * h + h)
+    if 5 * 4 * weights > memory / 2:
+        raise ValueError(f"--hidden {h}: the networks would need about {5 * 4 * weights / 2**30:.3g} GiB; this "
+                         f"machine has {memory / 2**30:.3g} GiB")
+    # a row: observations and next observations, state and next state, actions, rewards, the snapshot
+    # (mean, log_std, u), and the index's priority, drift and bookkeeping
+    row = 4 * (2 * obs + 2 * state + act + n + 3 * act) + 32
+    if args.buffer_size * row > memory:
+        raise ValueError(f"--buffer-size {args.buffer_size}: a full buffer would need about "
+                         f"{args.buffer_size * row / 2**30:.3g} GiB for --env {args.env}; this machine has "
+                         f"{memory / 2**30:.3g} GiB")
+
+
 def learner(args, e):
     """The run's learner on env e's sizes: MASAC with the replay strategy's loss side, or MATD3."""
     if args.algo == "matd3":
@@ -104,9 +126,13 @@ class Run:
     def __init__(self, args, run_dir):
         self.args, self.dir = args, run_dir
         torch.manual_seed(args.seed)
-        torch.set_num_threads(args.threads)
+        # --threads auto: the updates' count is measured and chosen as the run goes (ThreadChooser)
+        self.chooser = ThreadChooser(auto_threads()) if args.threads == "auto" else None
+        torch.set_num_threads(self.chooser.most if self.chooser else args.threads)
+        self.updates, self.row_threads = 0, {}  # updates made in this process; updates per count since the last row
         self.env, self.eval_env = task_env(args), task_env(args)
         e = self.env
+        check_memory(args, e)
         self.learner = learner(args, e)
         self.buffer = ReplayBuffer(e.obs_dims, e.act_dims, e.state_dim, args.buffer_size, kind=ALGOS[args.algo],
                                    strategy=args.replay, zeta_target=args.zeta_target, kappa=args.kappa,
@@ -216,7 +242,7 @@ class Run:
 
             # --- learn: one update per environment step, Algorithm 1's replay around it
             if self.step > args.learning_starts:
-                self.learn()
+                self.timed_learn()
             # --- evaluate the deterministic policy, log, checkpoint
             # a row follows every evaluation too, so that none is overwritten before it is logged
             evaluated = self.step % args.eval_every == 0 or self.step == args.steps
@@ -234,9 +260,23 @@ class Run:
                     or time.monotonic() - self.saved_at >= 60 * args.checkpoint_minutes):
                 self.save()
             if progress is not None:
+                if self.step == args.learning_starts + 1:  # from here the rate is the learning steps'
+                    progress.bar_format, progress.initial, progress.start_t = None, self.step - 1, time.time()
                 progress.update(1)
         if self.saved_step != self.step:
             self.save()
+
+    def timed_learn(self):
+        """learn(), on the thread count --threads gives (or the chooser picks), counted per log row."""
+        threads = self.chooser.count(self.updates) if self.chooser else torch.get_num_threads()
+        if threads != torch.get_num_threads():
+            torch.set_num_threads(threads)
+        start = time.perf_counter()
+        self.learn()
+        if self.chooser:
+            self.chooser.record(self.updates, time.perf_counter() - start)
+        self.updates += 1
+        self.row_threads[threads] = self.row_threads.get(threads, 0) + 1
 
     def learn(self):
         """One MASAC update and the buffer's side of it (Algorithm 1, one pass of the loop)."""
@@ -312,10 +352,17 @@ class Run:
             writer.writerow([fmt(v) for v in row.values()])
         timing = os.path.join(self.dir, "timing.csv")
         new = not os.path.exists(timing)
+        # the thread count most of the row's updates ran on (the warm-up's: the count set, no update)
+        threads = max(self.row_threads, key=self.row_threads.get) if self.row_threads else torch.get_num_threads()
+        if not new:  # a run begun before the column was logged goes on without it
+            with open(timing) as f:
+                new_header = f.readline().strip().endswith(",threads")
         with open(timing, "a", newline="") as f:
             if new:
-                f.write("step,seconds,steps_per_s\n")
-            f.write(f"{self.step},{elapsed:.3f},{steps / max(elapsed, 1e-9):.2f}\n")
+                f.write("step,seconds,steps_per_s,threads\n")
+            row = f"{self.step},{elapsed:.3f},{steps / max(elapsed, 1e-9):.2f}"
+            f.write(f"{row},{threads}\n" if new or new_header else f"{row}\n")
+        self.row_threads = {}
         self.finished, self.losses, self.dropped, self.diagnostics, self.fidelity = [], [], [], [], []
 
     def postfix(self):
@@ -325,6 +372,11 @@ class Run:
         if self.buffer.windowed:
             text += f" zeta {s['zeta']:.3g} window {s['window_frac']:.2f}"
         return text
+
+
+def auto_threads():
+    """The most threads --threads auto tries: every core this process may use, up to THREAD_CAP."""
+    return min(len(os.sched_getaffinity(0)), THREAD_CAP)
 
 
 @contextlib.contextmanager
@@ -338,6 +390,68 @@ def one_thread():
     finally:
         if threads > 1:
             torch.set_num_threads(threads)
+
+
+class ThreadChooser:
+    """--threads auto: torch's thread count for the updates, chosen by measuring them.
+
+    Torch's intra-op threads wait for each other at every small matmul, so on a machine whose cores
+    are busy with other work the most threads can be many times slower than one, while on a quiet
+    machine they are faster. The update's result does not depend on the count (progress.csv is the
+    same at any), so it may change at any update. A trial times `trial` updates at one thread and
+    `trial` at `most`, taking turns in blocks of `block`, and keeps the count whose median update was
+    faster. A trial runs first, every `period` updates after, and as soon as the kept count's updates
+    have slowed to `slower` times the trial's median (over the last `trial` of them). While one
+    thread is kept, `probe` updates run at `most` once `probe_every` have passed, and a trial follows
+    if they were faster; each probe that was not doubles the wait for the next, up to `period` (on a
+    machine that stays busy the probes' slow updates thin out)."""
+
+    def __init__(self, most, period=5000, trial=10, block=5, slower=2.0, probe_every=100, probe=2):
+        self.most, self.period, self.trial, self.block, self.slower = most, period, trial, block, slower
+        self.probe_every, self.probe = probe_every, probe
+        self.chosen, self.trial_start, self.expected = most, 0, None
+        self.times, self.recent, self.probes = {}, [], []
+        self.wait, self.probe_at = probe_every, None  # while one thread is kept: the next probe's first update
+
+    def count(self, k):
+        """The thread count for update k (0, 1, ... counted from this chooser's first)."""
+        phase = k - self.trial_start
+        if self.most == 1:
+            return 1
+        if phase < 2 * self.trial:
+            return 1 if (phase // self.block) % 2 == 0 else self.most
+        if self.chosen == 1 and self.probe_at is not None and self.probe_at <= k < self.probe_at + self.probe:
+            return self.most
+        return self.chosen
+
+    def record(self, k, seconds):
+        """Update k took `seconds` at count(k)."""
+        if self.most == 1:
+            return
+        phase, count = k - self.trial_start, self.count(k)
+        if phase < 2 * self.trial:
+            self.times.setdefault(count, []).append(seconds)
+            if phase == 2 * self.trial - 1:
+                medians = {n: float(np.median(ts)) for n, ts in self.times.items()}
+                self.chosen = min(medians, key=lambda n: (medians[n], n))
+                self.expected, self.times, self.recent, self.probes = medians[self.chosen], {}, [], []
+                self.wait, self.probe_at = self.probe_every, k + 1 + self.probe_every
+            return
+        if count != self.chosen:  # a probe
+            self.probes.append(seconds)
+            if len(self.probes) == self.probe:
+                if float(np.median(self.probes)) < self.expected:
+                    self.trial_start = k + 1
+                else:
+                    self.wait = min(2 * self.wait, self.period)
+                    self.probe_at = k + 1 + self.wait
+                self.probes = []
+            return
+        self.recent = self.recent[-(self.trial - 1):] + [seconds]
+        slowed = (self.chosen > 1 and len(self.recent) == self.trial
+                  and float(np.median(self.recent)) > self.slower * self.expected)
+        if phase >= self.period or slowed:
+            self.trial_start = k + 1
 
 
 def window_fidelity(cached, fresh, zeta_eff):
@@ -405,11 +519,34 @@ def write_json(path, data):
 
 def single_run_config(args):
     """What config.json records: every setting of one run (not how it was launched)."""
-    launch = ("resume", "stop_at", "checkpoint_minutes", "progress", "seeds", "workers", "ray")
+    launch = ("resume", "restart", "stop_at", "checkpoint_minutes", "progress", "seeds", "workers", "ray")
     config = {k: v for k, v in vars(args).items() if k not in launch}
     config["env_option"] = [list(o) for o in config["env_option"]]
     config["drift"] = ALGOS[args.algo]  # the buffer's drift kind: KL (gaussian) or L2 (deterministic)
     return config
+
+
+def check_progress(run_dir, step, log_every, eval_every):
+    """Raise CheckpointError, naming progress.csv, if it cannot continue a run whose checkpoint is at
+    `step`: missing, not a progress.csv, or ending before the last row the run wrote by then (its
+    rows would be lost for good)."""
+    expected = max(step // log_every * log_every, step // eval_every * eval_every)
+    path = os.path.join(run_dir, "progress.csv")
+    if not expected:
+        return
+    if not os.path.isfile(path):
+        raise CheckpointError(f"{path} is missing, but the checkpoint is at step {step}: the rows before it would be "
+                              "lost; put the file back, or give --restart to start the run over")
+    with open(path, newline="") as f:
+        lines = [line for line in f.read().splitlines(keepends=True) if line.endswith("\n")]
+    steps = [line.split(",", 1)[0] for line in lines[1:]]
+    if not lines or not lines[0].startswith("step,") or not all(s.isdigit() for s in steps):
+        raise CheckpointError(f"{path} is damaged (not the rows of a run): put the run's file back, or give "
+                              "--restart to start the run over")
+    last = max((int(s) for s in steps if int(s) <= step), default=0)
+    if last < expected:
+        raise CheckpointError(f"{path} ends at step {last}, but the checkpoint is at step {step} (rows up to "
+                              f"{expected} were written): put the whole file back, or give --restart to start over")
 
 
 def truncate_csv(path, step):
@@ -436,16 +573,46 @@ def logged_step(run_dir):
     return int(step) if step.isdigit() else 0
 
 
-def finished_without_checkpoint(run_dir):
-    """A run folder that reached its budget (config.json's steps) and has no checkpoint.pt: the
-    form results are kept in. Such a run is complete; starting it over would only erase it."""
-    if os.path.isfile(os.path.join(run_dir, "checkpoint.pt")):
-        return False
+def checkpoint_step(run_dir):
+    """The step of run_dir's checkpoint.pt; None without one, 0 for one that cannot be read (resuming
+    it then says what is wrong)."""
+    path = os.path.join(run_dir, "checkpoint.pt")
+    if not os.path.isfile(path):
+        return None
     try:
-        steps = read_config(os.path.join(run_dir, "config.json"))["steps"]
-    except (OSError, ValueError, KeyError):
-        return False
-    return logged_step(run_dir) >= steps
+        return int(torch.load(path, weights_only=False)["step"])
+    except Exception:  # truncated or foreign
+        return 0
+
+
+def run_state(run_dir):
+    """A run folder's own budget (config.json's steps; 0 if unreadable), the steps it has made (its
+    checkpoint's step, else progress.csv's last whole row) and whether it has checkpoint.pt."""
+    try:
+        budget = int(read_config(os.path.join(run_dir, "config.json"))["steps"])
+    except (OSError, ValueError, KeyError, TypeError):
+        budget = 0
+    at = checkpoint_step(run_dir)
+    return budget, logged_step(run_dir) if at is None else at, at is not None
+
+
+def next_action(run_dir, steps, resume=False):
+    """What a run folder asked to reach `steps` needs, for a grid and for --resume alike: "done"
+    (it reached its own budget, and `steps` is no further; a grid skips it), "resume" (from
+    checkpoint.pt) or "restart" (no checkpoint yet: from step 0 there). ValueError, in one line,
+    where it cannot: below the steps an unfinished run has made (or any run, with resume: --resume
+    never shortens a run), or beyond a finished run kept without its checkpoint."""
+    budget, made, checkpoint = run_state(run_dir)
+    if steps < made and (resume or made < budget):
+        raise ValueError(f"{run_dir}: --steps {steps} is below the {made} steps the run has made (of its {budget}); "
+                         f"continue it with --steps {max(budget, made)} or more, or give another --runs-dir")
+    if made >= budget and steps <= made:
+        return "done"
+    if not checkpoint and made >= budget:
+        raise ValueError(f"{run_dir}: the run finished its {made} steps and has no checkpoint.pt to continue from "
+                         f"(results are kept without them): it cannot go on to {steps}; start a new run, or give "
+                         "another --runs-dir")
+    return "resume" if checkpoint else "restart"
 
 
 class CheckpointError(Exception):

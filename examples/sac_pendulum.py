@@ -21,7 +21,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.append(os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))  # after the script's own folder
 from pcper import CONTROLLERS, STRATEGIES, ReplayBuffer  # noqa: E402
 
 
@@ -46,6 +46,8 @@ def parse_args(argv=None):
     args = p.parse_args(argv)
     if args.learning_starts < args.batch_size or args.total_timesteps <= args.learning_starts:
         p.error("need --batch-size <= --learning-starts < --total-timesteps")
+    if args.controller != "paper" and not STRATEGIES[args.replay]["windowed"]:
+        p.error(f"--controller {args.controller} moves a consistency window: it applies to pc and pcper")
     if args.out and os.path.exists(args.out):  # it may be a committed result
         p.error(f"--out {args.out} exists already: name a new file")
     return args
