@@ -653,7 +653,9 @@ def bench_threads(rows, steps, rounds, hidden):
     """A lone run's steps per second on one torch thread against run.py's default (--threads auto),
     on a quiet machine and while a second process keeps one core busy; the four cases take turns,
     round by round. Torch's thread count is per process: the --threads 1 run sets its own, the auto
-    run's chooser sets its count at every update it changes."""
+    run's chooser sets its count at every update it changes. The chooser needs about a hundred
+    updates to follow a change of load, so rounds much shorter than a thousand steps measure how
+    fast it adapts rather than what it chose."""
     runs = {"--threads 1": make_run("pcper", 3, rows, hidden, threads=1),
             "auto": make_run("pcper", 3, rows, hidden, threads=None)}
     seconds = {(load, name): [] for load in ("quiet", "busy") for name in runs}
@@ -888,7 +890,7 @@ def main():
     if args.only in (None, "one-agent"):
         bench_one_agent(*((2_000, 2, 2) if args.quick else (100_000, 12, 7)), baseline=baseline)
     if args.only in (None, "threads"):
-        bench_threads(*((2_000, 20, 2, 64) if args.quick else (10_000, 300, 15, 256)))
+        bench_threads(*((2_000, 20, 2, 64) if args.quick else (10_000, 1000, 3, 256)))
     if args.only in (None, "checkpoint"):
         bench_checkpoint(*(([100, 10_000], 100_000, 1) if args.quick else ([100, 100_000, 1_000_000], 5_000_000, 3)))
 

@@ -198,8 +198,8 @@ def build_parser():
     a("--device", default="cpu", help="torch device: cpu, or cuda (cuda:N) when present")
     a("--threads", type=threads_arg, default=None,
       help=f"torch CPU threads, or auto: a single run's default, which measures its updates at 1 and at every "
-           f"core it may use (at most {THREAD_CAP}) and keeps the faster, again every 5000 updates and whenever "
-           "they slow down; a grid's runs default to 1 each")
+           f"core it may use (at most {THREAD_CAP}) and keeps the faster, measuring again as the machine's load "
+           "changes (README); a grid's runs default to 1 each")
     a("--runs-dir", default="runs", type=report.writable_folder, help="where run folders go")
     a("--resume", metavar="RUN_DIR", default=None,
       help="continue the run in RUN_DIR from its checkpoint (or start it over there if it has none); "

@@ -586,3 +586,43 @@ def test_report_long_with_fewer_evaluations_than_its_window_draws_no_running_mea
     run.main(["report", "long", str(tmp_path / "runs"), "--ours", "pcper", "--other", "per", "--budgets", "300",
               "--out", str(out)])
     assert "| pcper | none |" in out.read_text() and (tmp_path / "long.png").exists()
+
+
+def test_damaged_run_folders_are_named_and_set_aside(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    fake_run(runs, "spread", "per", 0, [-20, -15])
+    for name, config, progress in (("empty-config", "{}", "step\n100\n"), ("garbage-config", "{ not json", "step\n"),
+                                   ("empty-progress", json.dumps(dict(env="spread", replay="per", seed=1, steps=200)), "")):
+        (runs / name).mkdir()
+        (runs / name / "config.json").write_text(config)
+        (runs / name / "progress.csv").write_text(progress)
+    out = run.main(["report", str(runs), "--out", str(tmp_path / "rep")])
+    text = open(os.path.join(out, "table.md")).read()
+    assert "| spread | 200 | mean | -15.00 (n=1)" in text  # the finished run is still reported
+    for name in ("empty-config", "garbage-config", "empty-progress"):
+        assert name in text.split("Set aside: runs whose files are damaged:")[1]
+
+
+def test_a_table_of_unfinished_runs_only_has_matching_columns(tmp_path):
+    fake_run(tmp_path, "spread", "per", 0, [-20], steps=5000)
+    text = report.table_markdown(report.load_runs(tmp_path))
+    header, separator = [line for line in text.splitlines() if line.startswith("|")][:2]
+    assert header.count("|") == separator.count("|")
+
+
+def test_confirm_and_noise_refuse_what_cannot_make_their_test(tmp_path, capsys):
+    for seed in range(3):
+        fake_run(tmp_path / "runs", "spread", "per", seed, [-20, -15 - seed])
+    fake_run(tmp_path / "runs", "spread", "pcper", 0, [-20, -14])  # one seed
+    for argv, message in ((["confirm", str(tmp_path / "runs"), "--ours", "pcper", "--primary", "per"],
+                           "fewer than 2 finished seeds"),
+                          (["confirm", str(tmp_path / "runs"), "--ours", "per", "--primary", "per"],
+                           "must name different configurations"),
+                          (["noise", str(tmp_path / "empty.json"), "--seeds-from", str(tmp_path / "runs")],
+                           "empty.json cannot be read")):
+        (tmp_path / "empty.json").write_text("{}")
+        with pytest.raises(SystemExit) as e:
+            run.main(["report", *argv, "--out", str(tmp_path / "x.md")])
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+        assert not (tmp_path / "x.md").exists()

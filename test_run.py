@@ -639,9 +639,12 @@ def test_the_chooser_keeps_the_faster_count_and_tries_again_when_it_slows():
     for k in range(k + 1, k + 9):
         chooser.record(k, 1.0 if chooser.count(k) == 1 else 0.6)
     assert chooser.chosen == 2 and chooser.count(k + 1) == 2
-    for k in range(k + 1, k + 5):  # and then the other core fills up: the kept count's updates slow down
+    for k in range(k + 1, k + 3):  # and then the other core fills up: the kept count's updates slow down
         chooser.record(k, 3.0)
-    assert chooser.trial_start == k + 1 and chooser.count(k + 1) == 1
+    assert chooser.chosen == 1 and chooser.count(k + 1) == 1  # one thread at once, no trial
+    for k in range(k + 1, k + 5):  # its own speed measured first, then probes as before
+        chooser.record(k, 1.0)
+    assert chooser.expected == 1.0 and chooser.probe_at == k - 3 + 10
     single = training.ThreadChooser(1)
     assert single.count(0) == 1 and single.chosen == 1
 

@@ -400,9 +400,9 @@ class ThreadChooser:
     machine they are faster. The update's result does not depend on the count (progress.csv is the
     same at any), so it may change at any update. A trial times `trial` updates at one thread and
     `trial` at `most`, taking turns in blocks of `block`, and keeps the count whose median update was
-    faster. A trial runs first, every `period` updates after, and as soon as the kept count's updates
-    have slowed to `slower` times the trial's median (over the last `trial` of them). While one
-    thread is kept, `probe` updates run at `most` once `probe_every` have passed, and a trial follows
+    faster. A trial runs first and every `period` updates after. Should the kept count's updates
+    slow to `slower` times the trial's median (over the last `block` of them), one thread takes over
+    at once. While one thread is kept, `probe` updates run at `most` once `probe_every` have passed, and a trial follows
     if they were faster; each probe that was not doubles the wait for the next, up to `period` (on a
     machine that stays busy the probes' slow updates thin out)."""
 
@@ -447,10 +447,17 @@ class ThreadChooser:
                     self.probe_at = k + 1 + self.wait
                 self.probes = []
             return
-        self.recent = self.recent[-(self.trial - 1):] + [seconds]
-        slowed = (self.chosen > 1 and len(self.recent) == self.trial
-                  and float(np.median(self.recent)) > self.slower * self.expected)
-        if phase >= self.period or slowed:
+        if self.expected is None:  # one thread just taken over from a slowed count: its speed first
+            self.recent.append(seconds)
+            if len(self.recent) == self.trial:
+                self.expected, self.recent = float(np.median(self.recent)), []
+            return
+        self.recent = self.recent[-(self.block - 1):] + [seconds]
+        if self.chosen > 1 and len(self.recent) == self.block and float(np.median(self.recent)) > self.slower * self.expected:
+            # slowed: another process has taken a core; one thread at once, probes to come back
+            self.chosen, self.expected, self.recent = 1, None, []
+            self.wait, self.probe_at = self.probe_every, k + 1 + self.probe_every
+        elif phase >= self.period:
             self.trial_start = k + 1
 
 
