@@ -27,9 +27,10 @@ with the controller, and leaves the window and the draws to a sampling index:
 zeta only ever moves by factors of kappa from zeta_0, so it lives on a ladder of radii zeta_0 kappa^k
 (`Ladder`); k is the rung. The ladder index keeps each row in the drift bucket of the lowest rung at
 or above its drift, so the window at rung k is the union of buckets <= k. Rows are grouped in blocks
-of FAN; it keeps, per bucket and block, the summed priority, and a FAN-ary hierarchy of the summed
-priority inside the current window. A draw picks a top node by one small cumsum, descends, and picks
-a row inside its block; moving zeta by a rung adds or drops one bucket's block sums. Rungs off the
+of FAN; it keeps, per block and bucket k, the summed priority of the block's rows in buckets <= k,
+and a FAN-ary hierarchy of the summed priority inside the current window. A write sums its blocks
+afresh from their rows; a draw picks a top node by one small cumsum, descends, and picks a row inside
+its block; moving zeta reads each block's sum at the new rung. Rungs off the
 tabulated ladder (reachable only with the safeguards off) use the reference functions, exactly.
 
 The file reads in the paper's order: the pure functions, the ladder and the two indexes,
@@ -428,8 +429,9 @@ def _choose(weights, u):
 
 class LadderIndex:
     """The same answers as FlatIndex from sums kept per drift bucket and block of FAN rows, so that
-    a draw costs O(log capacity) instead of O(|B|). The sums are updated incrementally in float64; a
-    draw that rounding sends to a row outside the window is redrawn, so the distribution stays exact."""
+    a draw costs O(log capacity) instead of O(|B|). Every sum is float64 and a function of the rows
+    stored now (a written block is summed afresh from its rows, never by deltas); a draw that
+    rounding sends to a row outside the window is redrawn, so the distribution stays exact."""
 
     def __init__(self, capacity, ladder, drift, per_weights):
         self.ladder, self.drift = ladder, drift
