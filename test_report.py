@@ -626,3 +626,15 @@ def test_confirm_and_noise_refuse_what_cannot_make_their_test(tmp_path, capsys):
         err = capsys.readouterr().err
         assert e.value.code == 2 and message in err and len(err.strip().splitlines()) == 1, err
         assert not (tmp_path / "x.md").exists()
+
+
+def test_every_headline_interval_the_readmes_quote_is_in_a_committed_table():
+    import re
+    tables = "".join(open(p).read() for p in glob.glob(os.path.join(HERE, "results", "*", "table.md")))
+    pattern = re.compile(r"([+−-]?\d+\.\d) % \[([+−-]?\d+\.\d), ([+−-]?\d+\.\d)\]")
+    quoted = [m.groups() for path in ("README.md", "results/README.md")
+              for m in pattern.finditer(open(os.path.join(HERE, path)).read())]
+    assert len(quoted) >= 3
+    for gain, low, high in quoted:
+        text = f"{gain} % [{low}, {high}]".replace("−", "-")
+        assert text in tables, text
