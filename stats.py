@@ -20,7 +20,8 @@ MIN_IQM_SEEDS = 4  # trim_mean(x, 0.25) trims nothing below 4 seeds: the "IQM" w
 
 
 def iqm(x, axis=-1):
-    """The interquartile mean: the mean of the middle half (Agarwal et al. 2021)."""
+    """The interquartile mean (Agarwal et al. 2021), as scipy's trim_mean(x, 0.25): int(0.25 n) values
+    are cut from each end, so at n = 5 or 10 the mean of the middle 3 or 6 (not a fractional IQM)."""
     return stats.trim_mean(x, 0.25, axis=axis)
 
 
@@ -36,9 +37,13 @@ def iqm_interval(x, rng, level=LEVEL):
 def welch(a, b, level):
     """Welch's t-test of mean(a) = mean(b): the two-sided p-value and the confidence interval of
     mean(a) - mean(b) at `level`. With no spread in either group: p 0 or 1, the interval a point."""
-    if np.ptp(a) == 0 and np.ptp(b) == 0:
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    if min(len(a), len(b)) < 2:
+        raise ValueError(f"Welch's test needs at least 2 values a side; got {len(a)} and {len(b)}")
+    scale = max(np.abs(a).max(), np.abs(b).max(), 1.0)
+    if np.ptp(a) <= 1e-12 * scale and np.ptp(b) <= 1e-12 * scale:  # no spread beyond rounding
         d = float(np.mean(a) - np.mean(b))
-        return (0.0 if d else 1.0), (d, d)
+        return (0.0 if abs(d) > 1e-12 * scale else 1.0), (d, d)
     test = stats.ttest_ind(a, b, equal_var=False)
     ci = test.confidence_interval(confidence_level=level)
     return float(test.pvalue), (float(ci.low), float(ci.high))
@@ -73,7 +78,7 @@ def holm_levels(pvalues, level=LEVEL):
 def verdict(diff, p_holm, level=LEVEL):
     """The only words the report uses for a difference: better or worse where Holm's step-down rule
     rejects equality (the Holm-adjusted p-value below 1 - level), else no detectable difference."""
-    if p_holm < round(1 - level, 12):  # 1 - 0.95 is 0.05 plus rounding
+    if p_holm < round(1 - level, 12) and diff != 0:  # 1 - 0.95 is 0.05 plus rounding
         return "better" if diff > 0 else "worse"
     return "no detectable difference"
 
@@ -102,8 +107,10 @@ def compare(ours, baselines, rng, level=LEVEL):
 
 
 def improvement(ours, best):
-    """Relative improvement of ours over best, as a fraction of |best| (positive: ours is higher)."""
-    return (ours - best) / abs(best)
+    """Relative improvement of ours over best, as a fraction of |best| (positive: ours is higher);
+    nan where best is 0, for which no relative figure exists."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(best == 0, np.nan, (ours - best) / np.where(best == 0, 1.0, np.abs(best)))
 
 
 def resampled_means(x, rng):
@@ -135,14 +142,24 @@ def welch_power(diff, sd, n_a, n_b, level=LEVEL):
     dof = (1 / n_a + 1 / n_b) ** 2 / (1 / (n_a ** 2 * (n_a - 1)) + 1 / (n_b ** 2 * (n_b - 1)))
     t = stats.t.ppf(1 - (1 - level) / 2, dof)
     delta = abs(diff) / se
-    return float(stats.nct.sf(t, dof, delta) + stats.nct.cdf(-t, dof, delta))
+    upper, lower = stats.nct.sf(t, dof, delta), stats.nct.cdf(-t, dof, delta)
+    # scipy's noncentral t returns nan far in its tails: the lower tail is then ~0, the upper ~ normal's
+    upper = stats.norm.sf(t - delta) if np.isnan(upper) else upper
+    return float(upper + (0.0 if np.isnan(lower) else lower))
 
 
 def detectable(sd, n_a, n_b, level=LEVEL, power=0.8):
-    """The smallest true difference a two-sided Welch test detects with the given power."""
+    """The smallest true difference a two-sided Welch test detects with the given power; inf if none
+    does within 1000 standard errors (tiny groups)."""
     from scipy import optimize
-    se = sd * np.sqrt(1 / n_a + 1 / n_b)  # power is about 1 by 8 standard errors
-    return float(optimize.brentq(lambda d: welch_power(d, sd, n_a, n_b, level) - power, 1e-9 * se, 8 * se))
+    se = sd * np.sqrt(1 / n_a + 1 / n_b)
+    gap = lambda d: welch_power(d, sd, n_a, n_b, level) - power
+    high = 8 * se  # power is about 1 by 8 standard errors, unless the groups are tiny
+    while not gap(high) > 0:
+        high *= 2
+        if high > 1000 * se:
+            return float("inf")
+    return float(optimize.brentq(gap, 1e-9 * se, high))
 
 
 def block_means(returns, block):
@@ -157,6 +174,8 @@ def plateau_step(steps, values, window, rise):
     evaluations (single evaluations may exceed it). steps (k,) ascending,
     values (k,) (a mean over seeds, say). None when fewer than `window` evaluations follow that
     step: the curve may still be rising at the end of the run, and the budget cannot tell."""
+    if not rise >= 0:
+        raise ValueError(f"rise must be >= 0; got {rise}")
     values = np.asarray(values, float)
     if len(values) < window:
         return None

@@ -125,3 +125,16 @@ def test_welch_power_with_unequal_groups_matches_simulated_rejections():
     a, b = rng.normal(1.5, 1.0, (20_000, 3)), rng.normal(0.0, 1.0, (20_000, 8))
     rejected = (sp.ttest_ind(a, b, axis=1, equal_var=False).pvalue < 0.05).mean()
     assert stats.welch_power(1.5, 1.0, 3, 8) == pytest.approx(rejected, abs=0.05)
+
+
+def test_the_statistics_edge_cases_give_answers_not_errors():
+    assert 0 < stats.detectable(1.0, 2, 10) < np.inf  # scipy's nan tails no longer stop the root search
+    assert stats.detectable(1.2, 10, 10) == pytest.approx(1.59, abs=0.01)
+    p, (low, high) = stats.welch(np.array([1.0, 1.0 + 1e-15, 1.0]), np.array([2.0, 2.0, 2.0 - 1e-15]), 0.95)
+    assert p == 0.0 and low == high == pytest.approx(-1.0)  # a spread of rounding is no spread
+    with pytest.raises(ValueError, match="at least 2 values a side"):
+        stats.welch(np.array([1.0]), np.array([1.0, 2.0]), 0.95)
+    assert stats.verdict(0.0, 0.01) == "no detectable difference"
+    assert np.isnan(stats.improvement(1.0, 0.0)) and stats.improvement(-9.0, -10.0) == pytest.approx(0.1)
+    with pytest.raises(ValueError, match="rise must be >= 0"):
+        stats.plateau_step(np.arange(30), np.zeros(30), 10, -0.1)
