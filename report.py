@@ -20,7 +20,7 @@ import sys
 import numpy as np
 from pcper import CONSISTENCY_TARGET, STRATEGIES
 from stats import (LEVEL, MIN_IQM_SEEDS, MIN_SEEDS, block_means, compare, detectable, headline, holm_levels,
-                   iqm, iqm_interval, plateau_step, verdict, welch, welch_power)
+                   iqm, iqm_interval, plateau_step, shared_episodes_se, verdict, welch, welch_power)
 
 # Table I of the paper (MASAC base; mean ± std over seeds), at the paper's budgets
 PAPER = {
@@ -690,7 +690,48 @@ def noise_markdown(evaluations, runs_dir, block=10):
                      f"{blocks.min():.1f} to {blocks.max():.1f}) | {sd:.2f} ({dof}) | {se ** 2 / sd ** 2:.3g} |")
     lines += ["", f"Returns are the {', '.join(sorted({AGGREGATION[e['env']] for e in evaluations}))} over agents. "
               "The share is the variance of one block mean over the pooled seed variance of final returns."]
+    lines += shared_episode_lines(evaluations, runs_dir)
     return "\n".join(lines) + "\n"
+
+
+def shared_episode_lines(files, runs_dir):
+    """Where the study's final returns average several evaluations, which replay the same episodes
+    (common random numbers over time): their within-run SD, the correlation it implies and a final
+    return's evaluation s.e. (stats.shared_episodes_se), per evaluation file. None otherwise."""
+    finals_ = [r for r in load_runs(runs_dir) if not r["damaged"] and r["reached"] >= r["steps"]]
+    within, counts = [], set()
+    for run in finals_:
+        steps, returns = evaluations(run, AGGREGATION[run["env"]])
+        late = returns[steps >= (1 - FINAL_FRACTION) * run["reached"]]
+        counts.add(len(late))
+        if len(late) > 1:
+            within.append(late.var(ddof=1))
+    episodes = study_episodes(finals_)
+    if not within or len(counts) != 1 or episodes is None:
+        return []
+    (k,), s_w = counts, float(np.sqrt(np.mean(within)))
+    lines = ["", f"The study's final returns average k = {k} evaluations of the same episodes (the evaluation episodes "
+             f"are fixed: common random numbers over time). Their within-run SD, RMS over its {len(within)} runs, is "
+             f"{s_w:.3f}. With an evaluation's per-episode std sigma over E episodes, the correlation of one episode's "
+             "return across the k evaluations is rho = 1 - E s_w^2 / sigma^2, and a final return's evaluation s.e. "
+             "sigma sqrt((1 + (k - 1) rho) / (k E)) (sigma / sqrt(k E) if they were independent):", "",
+             "| run | sigma | E | rho | s.e. of a final return | if independent |", "|---|---:|---:|---:|---:|---:|"]
+    for e in files:
+        sigma = e[AGGREGATION[e["env"]]]["std"]
+        rho, se = shared_episodes_se(sigma, episodes, k, s_w)
+        lines.append(f"| `{os.path.basename(e['run_dir'].rstrip('/'))}` | {sigma:.2f} | {episodes} | {rho:.2f} | {se:.2f} | "
+                     f"{sigma / np.sqrt(k * episodes):.2f} |")
+    return lines
+
+
+def study_episodes(runs):
+    """The evaluation episodes every one of a study's runs used (config.json's eval_episodes), or
+    None if they differ or are not recorded."""
+    found = set()
+    for r in runs:
+        with open(os.path.join(r["dir"], "config.json")) as f:
+            found.add(json.load(f).get("eval_episodes"))
+    return found.pop() if len(found) == 1 else None
 
 
 def write_text(path, text):

@@ -6,6 +6,7 @@
     probability_of_improvement        P(a random seed of A beats one of B), and its bootstrap interval
     headline                          the paper's average improvement over the strongest baseline
     welch_power, detectable           what a design can see
+    shared_episodes_se                a final return's evaluation error when its evaluations share episodes
     block_means                       disjoint block means, for an evaluation's own noise
     plateau_step                      where a learning curve stops rising
 """
@@ -160,6 +161,17 @@ def detectable(sd, n_a, n_b, level=LEVEL, power=0.8):
         if high > 1000 * se:
             return float("inf")
     return float(optimize.brentq(gap, 1e-9 * se, high))
+
+
+def shared_episodes_se(sigma, episodes, k, within_sd):
+    """The evaluation standard error of a final return that averages k evaluations of the same
+    `episodes` start states (fixed evaluation episodes), from the per-episode std sigma of one
+    evaluation and the within-run SD of those k evaluations: (rho, se), rho the implied correlation
+    of one episode's return across the k evaluations, 1 - episodes within_sd^2 / sigma^2 clipped to
+    [0, 1], and se = sigma sqrt((1 + (k - 1) rho) / (k episodes)): sigma / sqrt(k episodes) when the
+    evaluations are independent, sigma / sqrt(episodes) when they repeat one policy."""
+    rho = float(np.clip(1 - episodes * within_sd ** 2 / sigma ** 2, 0.0, 1.0))
+    return rho, float(sigma * np.sqrt((1 + (k - 1) * rho) / (k * episodes)))
 
 
 def block_means(returns, block):

@@ -424,6 +424,8 @@ def test_every_committed_table_recomputes_from_the_committed_runs(study, monkeyp
                                      "--seeds-from", "results/spread_window/runs"]),
     ("results/hopper_noise/noise.md", ["noise", *sorted(glob.glob(os.path.join(HERE, "results/hopper_noise/*.json"))),
                                        "--seeds-from", "results/hopper_window/runs"]),
+    ("results/eval_noise/noise_confirm.md", ["noise", *sorted(glob.glob(os.path.join(HERE, "results/eval_noise/*.json"))),
+                                             "--seeds-from", "results/spread_confirm/runs"]),
     ("results/spread_confirm/confirm.md", ["confirm", "results/spread_confirm/runs", "--ours", "pcper quantile f=0.2",
                                            "--primary", "per", "--secondary", "uniform", "--curve"]),
     ("results/spread_long/long.md", ["long", "results/spread_long/runs", "--ours", "pcper quantile f=0.2", "--other",

@@ -138,3 +138,19 @@ def test_the_statistics_edge_cases_give_answers_not_errors():
     assert np.isnan(stats.improvement(1.0, 0.0)) and stats.improvement(-9.0, -10.0) == pytest.approx(0.1)
     with pytest.raises(ValueError, match="rise must be >= 0"):
         stats.plateau_step(np.arange(30), np.zeros(30), 10, -0.1)
+
+
+def test_a_final_returns_error_when_its_evaluations_share_episodes():
+    # one episode's return at evaluation k: its start state's part a_e (the same at every evaluation)
+    # plus the policy's change n_ke; the final return averages k evaluations of the same episodes
+    rng = np.random.default_rng(0)
+    k, episodes, sd_a, sd_n = 3, 100, 3.0, 2.0
+    sigma = np.hypot(sd_a, sd_n)  # one evaluation's per-episode std
+    within_sd = sd_n / np.sqrt(episodes)  # the SD of the k evaluation means inside one run
+    rho, se = stats.shared_episodes_se(sigma, episodes, k, within_sd)
+    assert rho == pytest.approx(sd_a ** 2 / sigma ** 2)
+    assert se == pytest.approx(np.sqrt(sd_a ** 2 / episodes + sd_n ** 2 / (k * episodes)))
+    draws = [(rng.normal(0, sd_a, episodes) + rng.normal(0, sd_n, (k, episodes))).mean() for _ in range(20_000)]
+    assert np.std(draws) == pytest.approx(se, rel=0.03)  # the simulated final return's spread
+    assert stats.shared_episodes_se(sigma, episodes, k, sigma / np.sqrt(episodes))[1] == pytest.approx(
+        sigma / np.sqrt(k * episodes))  # independent evaluations
