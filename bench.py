@@ -691,23 +691,49 @@ def bench_threads(rows, steps, rounds, hidden):
 
 
 def plot_overhead(curves, path):
+    """The replay side's share of the MASAC update against buffer rows, a panel per agent count
+    (curves: {agents: {strategy: [(rows, share)]}}); every measured size has its tick, and one legend
+    below the panels serves both."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, len(curves), figsize=(5.5 * len(curves), 4), sharey=True, squeeze=False)
+    import report
+    fig, axes = plt.subplots(1, len(curves), figsize=(5.5 * len(curves), 4.4), sharey=True, squeeze=False)
     for ax, (agents, by_strategy) in zip(axes[0], curves.items()):
+        sizes = sorted({x for points in by_strategy.values() for x, _ in points})
         for strategy, points in by_strategy.items():
             if points:
                 x, y = zip(*points)
-                ax.plot(x, 100 * np.array(y), marker="o", label=strategy)
+                ax.plot(x, 100 * np.array(y), marker="o", label=strategy, color=report.colour(strategy, STRATEGIES))
         ax.set(xscale="log", xlabel="buffer rows", title=f"Simple Spread, {agents} agents")
+        ax.set_xticks(sizes, [f"{x:.0e}".replace("e+0", "e") for x in sizes])
+        ax.minorticks_off()
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("replay side / MASAC update (%)")
-    axes[0][-1].legend(fontsize=8)
-    fig.tight_layout()
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def overhead_curves(markdown):
+    """plot_overhead's curves from the first table of a cost.md (its percentages), so that the figure
+    can be drawn again from the committed numbers without timing anything."""
+    lines = [l for l in markdown.splitlines() if l.startswith("|")]
+    header = [c.strip() for c in lines[0].strip("|").split("|")]
+    curves = {}
+    for line in lines[2:]:
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if len(cells) != len(header) or not cells[0].isdigit():
+            break  # the end of the first table
+        by_strategy = curves.setdefault(int(cells[0]), {s: [] for s in STRATEGIES})
+        for s in STRATEGIES:
+            share = cells[header.index(s)].partition("(")[2].partition(" %")[0]
+            if share:
+                by_strategy[s].append((float(cells[1]), float(share) / 100))
+    return curves
 
 
 def bench_cost(quick, out):
@@ -851,7 +877,7 @@ def main():
                         help="with --only one-agent: also time this other copy of pcper.py (say, an older checkout's) "
                         "as a case, and this pcper step's ratio to it")
     parser.add_argument("--only", choices=["replay", "masac", "cost", "share", "flat", "fidelity", "checkpoint",
-                                           "threads", "one-agent", "eval-share"],
+                                           "threads", "one-agent", "eval-share", "cost-figure"],
                         default=None,
                         help="run one section")
     args = parser.parse_args()
@@ -885,6 +911,12 @@ def main():
         if out:
             write_section(os.path.join(out, "cost.md"), lines)
             print(f"updated that section of {out}/cost.md")
+    if args.only == "cost-figure":  # cost.png again from --out's cost.md; nothing timed
+        if not out or not os.path.isfile(os.path.join(out, "cost.md")):
+            parser.exit(2, "bench.py: error: --only cost-figure needs --out naming a folder that holds a cost.md\n")
+        with open(os.path.join(out, "cost.md")) as f:
+            plot_overhead(overhead_curves(f.read()), os.path.join(out, "cost.png"))
+        print(f"drew {out}/cost.png from {out}/cost.md")
     if args.only == "eval-share":  # read from runs, nothing timed
         bench_eval_share("results/spread_confirm/runs", "results/eval_noise/runs")
     if args.only in (None, "one-agent"):

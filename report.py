@@ -16,11 +16,13 @@ import csv
 import json
 import os
 import sys
+import zlib
 
 import numpy as np
+from scipy.stats import t as t_dist
 from pcper import CONSISTENCY_TARGET, STRATEGIES
 from stats import (LEVEL, MIN_IQM_SEEDS, MIN_SEEDS, block_means, compare, detectable, headline, holm_levels,
-                   iqm, iqm_interval, plateau_step, shared_episodes_se, verdict, welch, welch_power)
+                   iqm, iqm_interval, plateau_step, share_interval, shared_episodes_se, verdict, welch, welch_power)
 
 # Table I of the paper (MASAC base; mean ± std over seeds), at the paper's budgets
 PAPER = {
@@ -164,21 +166,34 @@ def learner_label(config):
     return "".join(f" {words.get(k) or f'{k}={v:g}'}" for k, v in changed.items())
 
 
-# tab10's last four, then tab20b's: no configuration beyond the six strategies takes one of theirs
-EXTRA_COLOURS = ["C6", "C7", "C8", "C9"] + [f"#{r:02x}{g:02x}{b:02x}" for r, g, b in (
-    (57, 59, 121), (99, 121, 57), (140, 109, 49), (132, 60, 57), (123, 65, 115), (82, 84, 163), (181, 207, 107),
-    (231, 186, 82), (214, 97, 107), (206, 109, 189), (107, 110, 207), (140, 162, 82), (189, 158, 57),
-    (173, 73, 74), (165, 81, 148), (156, 158, 222), (206, 219, 156), (231, 203, 148), (231, 150, 156),
-    (222, 158, 214))]
+# One colour per configuration in every figure of every study, from palettes that colour-blind readers
+# can tell apart (Okabe & Ito's, then Tol's muted); black and grey are kept for the references.
+PALETTE = {"uniform": "#0072B2", "per": "#E69F00", "is": "#56B4E9", "refer": "#999933", "pc": "#009E73",
+           "pcper": "#CC79A7", "pcper quantile f=0.2": "#882255", "pc quantile f=0.2": "#117733",
+           "pcper quantile f=0.05": "#D55E00", "pcper quantile f=0.5": "#44AA99", "pcper consistency": "#332288",
+           "pcper quantile f=0.25": "#AA4499", "pcper quantile f=0.25 round-robin refresh": "#DDCC77",
+           "pcper zeta_target=2": "#88CCEE"}
+OTHER_COLOURS = ["#332288", "#88CCEE", "#44AA99", "#117733", "#999933", "#DDCC77", "#CC6677", "#882255",
+                 "#AA4499", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#0072B2"]
 
 
 def colour(name, names):
-    """A configuration's colour: a strategy keeps its own in every figure (C0-C5); every other
-    configuration in names gets one of its own, none of the strategies'."""
-    if name in STRATEGIES:
-        return f"C{list(STRATEGIES).index(name)}"
-    extras = sorted(n for n in names if n not in STRATEGIES)
-    return EXTRA_COLOURS[extras.index(name) % len(EXTRA_COLOURS)]
+    """A configuration's colour: its own in PALETTE, the same in every figure; any other configuration
+    gets one fixed by its name (a checksum into OTHER_COLOURS), moved on to the next colour only where
+    another configuration of the same figure (names) has it already."""
+    if name in PALETTE:
+        return PALETTE[name]
+    taken = {PALETTE[n] for n in names if n in PALETTE}
+    for other in sorted(n for n in names if n not in PALETTE):
+        k = zlib.crc32(other.encode()) % len(OTHER_COLOURS)
+        for step in range(len(OTHER_COLOURS)):
+            pick = OTHER_COLOURS[(k + step) % len(OTHER_COLOURS)]
+            if pick not in taken or step == len(OTHER_COLOURS) - 1:
+                break
+        taken.add(pick)
+        if other == name:
+            return pick
+    return OTHER_COLOURS[zlib.crc32(name.encode()) % len(OTHER_COLOURS)]
 
 
 def shown(name):
@@ -460,41 +475,82 @@ def paper_value(env, strategy):
     return None if not text or "sign missing" in text else float(text.split(" ±")[0])
 
 
+MAX_CURVES = 5  # more configurations than this in one curves figure: one panel each, beside the baselines
+
+
+def seed_curves(runs, env, name):
+    """A configuration's evaluation curves over its seeds, cut to the evaluations every seed reached:
+    (steps (k,), returns (seeds, k)), or None without any evaluation."""
+    curves = {r["seed"]: evaluations(r, AGGREGATION[env]) for r in runs if r["env"] == env and r["replay"] == name}
+    curves = [c for c in curves.values() if len(c[0])]
+    if not curves:
+        return None
+    k = min(len(c[0]) for c in curves)
+    return curves[0][0][:k], np.array([c[1][:k] for c in curves])
+
+
+def draw_curve(ax, steps, returns, color, label, band=True, **style):
+    """The mean over seeds with markers at the evaluations, and with band a ±1 std band (from 2 seeds)."""
+    mean = returns.mean(0)
+    ax.plot(steps, mean, color=color, label=label, **{"marker": "o", "markersize": 3, **style})
+    if band and len(returns) > 1:
+        std = returns.std(0, ddof=1)
+        ax.fill_between(steps, mean - std, mean + std, alpha=0.2, color=color)
+
+
 def plot_curves(runs, env, strategies, path, title, random=None):
     """Evaluation return against steps: the mean over seeds with markers at the evaluations and a
     ±1 std band (sample std, as in the tables), one colour per configuration; random play and Simple
-    Spread's scripted references as labelled lines; the
-    paper's Table I, at its own budget, in a note beside the axes, so it neither sits at this budget's
-    x nor stretches the y-axis."""
+    Spread's scripted references as labelled lines; the paper's Table I, at its own budget, in a note
+    beside the axes, so it neither sits at this budget's x nor stretches the y-axis. With more than
+    MAX_CURVES configurations, one panel each (shared axes), with uniform and per, where present, as
+    thin lines in every panel: eight overlapping bands cannot be read."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(10, 4.8))
-    aggregation = AGGREGATION[env]
-    for s in strategies:
-        curves = {r["seed"]: evaluations(r, aggregation) for r in runs if r["env"] == env and r["replay"] == s}
-        curves = [c for c in curves.values() if len(c[0])]
-        if not curves:
-            continue
-        k = min(len(c[0]) for c in curves)  # the evaluations every seed reached
-        steps, returns = curves[0][0][:k], np.array([c[1][:k] for c in curves])
-        mean = returns.mean(0)
-        std = returns.std(0, ddof=1) if len(returns) > 1 else np.zeros_like(mean)
-        color = colour(s, {r["replay"] for r in runs})  # a configuration keeps its colour in every figure
-        ax.plot(steps, mean, marker="o", markersize=3, label=f"{shown(s)} (n={len(curves)})", color=color)
-        ax.fill_between(steps, mean - std, mean + std, alpha=0.2, color=color)
-    draw_references(ax, env, random)
+    names = {r["replay"] for r in runs}
+    found = {s: c for s in strategies if (c := seed_curves(runs, env, s)) is not None}
+    seeds = max((len(c[1]) for c in found.values()), default=0)
+    label = lambda s: f"{shown(s)} (n={len(found[s][1])})"
+    baselines = [s for s in ("uniform", "per") if s in found] if len(found) > MAX_CURVES else []
+    panels = [[s] for s in found if s not in baselines] if baselines else [list(found)]
+    columns = min(3, len(panels))
+    rows = -(-len(panels) // columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(10, 4.8) if len(panels) == 1 else (5 * columns, 3.4 * rows + 1),
+                             sharex=True, sharey=True, squeeze=False)
+    for ax, panel in zip(axes.flat, panels):
+        for s in baselines:
+            draw_curve(ax, *found[s], colour(s, names), label(s), band=False, marker=None, linewidth=1.0, alpha=0.8)
+        for s in panel:
+            draw_curve(ax, *found[s], colour(s, names), label(s))
+        draw_references(ax, env, random)
+        if len(panels) > 1:
+            ax.set_title(label(panel[0]), fontsize=9)
+        ax.grid(alpha=0.3)
+    for ax in axes.flat[len(panels):]:
+        ax.axis("off")
+    for ax in axes.flat[:len(panels)]:
+        ax.tick_params(labelbottom=True)  # a panel with an empty one below it keeps its steps
+        ax.set_xlabel("environment steps")
+    for ax in axes[:, 0]:
+        ax.set_ylabel(f"evaluation return ({AGGREGATION[env]} over agents)")
+    legend_title = "band: ±1 std over the n seeds" if seeds > 1 else "one seed: no band"
     paper = [(s, paper_value(env, s)) for s in strategies if paper_value(env, s) is not None]
-    if paper:
-        note = "\n".join([f"paper, {PAPER_BUDGET[env] // 1000}k steps:"] + [f"{shown(s)} {v:g}" for s, v in paper])
-        ax.text(1.02, 0.0, note, transform=ax.transAxes, fontsize=8, va="bottom", ha="left")
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel(f"evaluation return ({aggregation} over agents)")
-    ax.set_title(title)
-    ax.legend(fontsize=8, title="band: ±1 std over the n seeds", title_fontsize=8, loc="upper left",
-              bbox_to_anchor=(1.01, 1.0))
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
+    note = "\n".join([f"paper, {PAPER_BUDGET[env] // 1000}k steps:"] + [f"{shown(s)} {v:g}" for s, v in paper])
+    if len(panels) == 1:
+        ax = axes[0, 0]
+        ax.set_title(title)
+        ax.legend(fontsize=8, title=legend_title, title_fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+        if paper:
+            ax.text(1.02, 0.0, note, transform=ax.transAxes, fontsize=8, va="bottom", ha="left")
+        fig.tight_layout()
+    else:
+        handles = {h.get_label(): h for ax in axes.flat for h in ax.get_legend_handles_labels()[0]}
+        fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=3, fontsize=8,
+                   title=legend_title + ("; thin: " + ", ".join(baselines) + " in every panel" if baselines else ""),
+                   title_fontsize=8)
+        fig.suptitle(title + (f"\n{note}".replace("\n", "; ").replace(":;", ":") if paper else ""), fontsize=10)
+        fig.tight_layout(rect=(0, 0.04 + 0.022 * (len(handles) // 3 + 1), 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
@@ -508,51 +564,58 @@ def seed_mean(runs, column):
 
 def plot_diagnostics(runs, env, path):
     """The window over training for pcper and pc, per configuration (mean over seeds, bold; each
-    seed faint): zeta and zeta_eff, window fraction, the buffer's drift percentiles against the
-    controller's thresholds (0.5, 1 and 1.5 zeta_target), window_violation, replay age."""
+    seed faint), a panel each: zeta, zeta_eff, window fraction, the buffer's drift percentiles against
+    the controller's thresholds (0.5, 1 and 1.5 zeta_target), window_violation, replay age. The drift
+    is the learner's (Gaussian KL for MASAC, L2 between actions for MATD3); the legend sits below."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    panels = [("zeta", "ζ (solid) and ζ_eff (dashed)", True), ("window_frac", "window fraction", False),
-              ("drift_p50", "buffer drift p50 (solid), p10, p90", True),
-              ("window_violation", "window_violation", False), ("replay_age", "replay age (steps)", False)]
-    fig, axes = plt.subplots(2, 3, figsize=(14, 7), sharex=True)
     windowed_runs = [r for r in runs if r["env"] == env and r["strategy"] in ("pcper", "pc")]
+    drift = {"masac": "Gaussian KL", "matd3": "L2 between actions"}
+    kinds = " / ".join(drift.get(a, a) for a in sorted({r["algo"] for r in windowed_runs}))
+    percentiles = any(r.get("drift_p50") for run in windowed_runs for r in run["rows"])
+    drift_column = "drift_p50" if percentiles else "median_drift"  # runs logged before the percentiles
+    drift_label = (f"buffer drift ({kinds}): p50 solid, p10 and p90 dotted" if percentiles
+                   else f"median cached drift ({kinds})")
+    panels = [("zeta", "ζ", True), ("zeta_eff", "ζ_eff (the radius used)", True),
+              ("window_frac", "window fraction", False), (drift_column, drift_label, True),
+              ("window_violation", "window_violation", False), ("replay_age", "replay age (steps)", False)]
+    fig, axes = plt.subplots(2, 3, figsize=(15, 7.5), sharex=True)
     names = sorted({r["replay"] for r in windowed_runs}, key=lambda n: (n not in STRATEGIES, n))
     for ax, (column, label, log) in zip(axes.flat, panels):
-        if column == "drift_p50" and not any(r.get("drift_p50") for run in windowed_runs for r in run["rows"]):
-            column, label = "median_drift", "median cached drift"  # runs logged before the percentiles
         for name in names:
             group, color = [r for r in windowed_runs if r["replay"] == name], colour(name, names)
-            extra = {"zeta": [("zeta_eff", "--")], "drift_p50": [("drift_p10", ":"), ("drift_p90", ":")]}.get(column, [])
+            extra = [("drift_p10", ":"), ("drift_p90", ":")] if column == "drift_p50" else []
             for col, style in [(column, "-")] + extra:
                 for run in group:
-                    rows = [r for r in run["rows"] if r.get(col)]
+                    rows = [r for r in run["rows"] if r.get(col) and (float(r[col]) > 0 or not log)]
                     ax.plot([int(r["step"]) for r in rows], [float(r[col]) for r in rows], ls=style,
                             color=color, alpha=0.15, linewidth=0.6)
                 steps, mean = seed_mean(group, col)
-                ax.plot(steps, mean, ls=style, color=color, linewidth=1.6)
-        if column in ("drift_p50", "median_drift"):
+                keep = mean > 0 if log else np.ones(len(mean), bool)  # a log axis has no place for 0
+                ax.plot(steps[keep], mean[keep], ls=style, color=color, linewidth=1.6)
+        if column == drift_column:
             for target in sorted({r["zeta_target"] for r in windowed_runs if r["zeta_target"]}):
                 for factor, style in ((0.5, ":"), (1.0, "-"), (1.5, ":")):
                     ax.axhline(factor * target, color="black", linestyle=style, linewidth=0.8)
-            ax.text(0.01, 0.02, "black: 0.5, 1 and 1.5 ζ_target", transform=ax.transAxes, fontsize=7)
-        ax.set_ylabel(label + (" (log)" if log else ""))
+            label += "\nblack: ζ_target (solid), 0.5 and 1.5 ζ_target (dotted)"
+        ax.set_title(label + (" (log)" if log else ""), fontsize=9)
         if log:
             ax.set_yscale("log")
         if column == "window_frac":
             ax.set_ylim(0, 1.05)
+        ax.tick_params(labelbottom=True)
         ax.grid(alpha=0.3)
     for ax in axes[1]:
         ax.set_xlabel("environment steps")
-    legend = axes.flat[-1]
-    for s in names:
-        seeds = len({r["seed"] for r in windowed_runs if r["replay"] == s})
-        legend.plot([], [], color=colour(s, names), label=f"{shown(s)} ({seeds} seed{'s' * (seeds != 1)})")
-    legend.legend(fontsize=9, loc="center")
-    legend.axis("off")
-    fig.suptitle(f"The consistency window on {env}: mean over seeds (bold), each seed (faint)")
-    fig.tight_layout()
+    seeds = {s: len({r["seed"] for r in windowed_runs if r["replay"] == s}) for s in names}
+    handles = [matplotlib.lines.Line2D([], [], color=colour(s, names), linewidth=1.6) for s in names]
+    fig.legend(handles, [f"{shown(s)} ({n} seed{'s' * (n != 1)})" for s, n in seeds.items()], loc="lower center",
+               ncol=min(4, len(names)), fontsize=9)
+    several = max(seeds.values(), default=0) > 1
+    fig.suptitle(f"The consistency window on {env}: " + ("mean over seeds (bold), each seed (faint)" if several
+                                                        else "one seed a configuration"))
+    fig.tight_layout(rect=(0, 0.05 + 0.03 * ((len(names) - 1) // 4), 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
@@ -564,57 +627,69 @@ def learning_mean(run, column):
 
 
 def tradeoff_points(runs, env):
-    """Per configuration: (name, mean window fraction, final-return IQM (the mean below MIN_IQM_SEEDS
-    seeds), its 95 % interval (nan below MIN_SEEDS), replay age,
-    window_violation), means over seeds of the learning rows' means. Without a window (uniform,
-    per, is, refer) every row may be replayed: the fraction is 1 and the violation undefined."""
-    rng, points = np.random.default_rng(0), []
+    """Per configuration: (name, mean window fraction, mean final return over seeds, its 95 % t
+    interval (nan below 2 seeds), replay age, window_violation), means over seeds of the learning
+    rows' means. Without a window (uniform, per, is, refer) every row may be replayed: the fraction is
+    1 and the violation undefined. The mean, not the IQM, since the tests compare means."""
+    points = []
     for name in sorted({r["replay"] for r in runs}, key=lambda n: (n not in STRATEGIES, n)):
         group = [r for r in runs if r["replay"] == name]
         finals_ = np.array([final_return(r, AGGREGATION[env]) for r in group])
         windows = np.array([window_means(r) for r in group])
         fraction = float(np.nanmean(windows[:, 0])) if windowed(name) else 1.0
         violation = float(np.nanmean(windows[:, 1])) if windowed(name) else float("nan")
-        value = float(iqm(finals_)) if len(finals_) >= MIN_IQM_SEEDS else float(finals_.mean())
-        interval = iqm_interval(finals_, rng) if len(finals_) >= MIN_SEEDS else (float("nan"),) * 2
-        points.append((name, fraction, value, interval,
+        half = (t_dist.ppf(0.975, len(finals_) - 1) * finals_.std(ddof=1) / np.sqrt(len(finals_))
+                if len(finals_) > 1 else float("nan"))
+        points.append((name, fraction, float(finals_.mean()), (finals_.mean() - half, finals_.mean() + half),
                        float(np.mean([learning_mean(r, "replay_age") for r in group])), violation))
     return points
 
 
+def spread_apart(xs, gap=0.015):
+    """x positions (k,) moved apart by gap where several configurations share one (within gap), so
+    that none hides another: each group centred on its own x."""
+    xs, out = np.asarray(xs, float), np.asarray(xs, float).copy()
+    for i, x in enumerate(xs):
+        same = [j for j in range(len(xs)) if abs(xs[j] - x) < gap]
+        out[i] = x + gap * (same.index(i) - (len(same) - 1) / 2)
+    return out
+
+
 def plot_tradeoff(runs, env, path, title):
-    """What a narrower window buys and costs: final return (IQM with a 95 % bootstrap interval over
-    seeds) against the mean window fraction, one point per configuration; beside it, replay age and
-    window_violation against the same fraction."""
+    """What a narrower window buys and costs, against the mean window fraction, one point per
+    configuration, in three panels of their own axes: the mean final return with a 95 % t interval
+    over seeds, replay age, window_violation. Configurations at one fraction (every one without a
+    window sits at 1) are drawn side by side; the legend sits below the panels, off the data."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     points = tradeoff_points(runs, env)
     names = [p[0] for p in points]
-    fig, (left, right) = plt.subplots(1, 2, figsize=(13, 5))
-    violation_ax = right.twinx()
-    for name, fraction, value, (low, high), age, violation in points:
+    xs = spread_apart([p[1] for p in points])
+    fig, (ret, age_ax, viol_ax) = plt.subplots(1, 3, figsize=(15, 5))
+    for x, (name, _, value, (low, high), age, violation) in zip(xs, points):
         color = colour(name, names)
         yerr = None if low != low else [[value - low], [high - value]]
-        left.errorbar([fraction], [value], yerr=yerr, fmt="o", color=color, capsize=4, label=shown(name))
-        right.scatter([fraction], [age], marker="o", color=color)
+        seeds = len({r["seed"] for r in runs if r["replay"] == name})
+        ret.errorbar([x], [value], yerr=yerr, fmt="o", color=color, capsize=4, label=f"{shown(name)} (n={seeds})")
+        age_ax.scatter([x], [age], marker="o", color=color)
         if violation == violation:
-            violation_ax.scatter([fraction], [violation], marker="s", facecolors="none", edgecolors=color)
-    left.set_xlabel("mean window fraction over learning rows (1: every row)")
-    left.set_ylabel(f"final return, IQM over seeds ({AGGREGATION[env]} over agents)")
-    left.legend(fontsize=8, title=f"IQM (the mean below {MIN_IQM_SEEDS} seeds); bars: 95 % bootstrap "
-                f"interval (from {MIN_SEEDS} seeds)", title_fontsize=8)
-    right.set_xlabel("mean window fraction over learning rows (1: every row)")
-    right.set_ylabel("replay age, mean over learning rows (steps): circles")
-    violation_ax.set_ylabel("window_violation, mean over learning rows: squares")
-    for ax in (left, right):
-        ax.set_xlim(0, 1.05)
+            viol_ax.scatter([x], [violation], marker="s", color=color)
+    ret.set_ylabel(f"final return, mean over seeds ({AGGREGATION[env]} over agents)")
+    ret.set_title("final return; bars: 95 % t interval over seeds", fontsize=10)
+    age_ax.set_ylabel("replay age (steps)")
+    age_ax.set_title("replay age, mean over learning rows", fontsize=10)
+    viol_ax.set_ylabel("window_violation")
+    viol_ax.set_title("window_violation, mean over learning rows (windowed only)", fontsize=10)
+    for ax in (ret, age_ax, viol_ax):
+        ax.set_xlim(0, 1.08)
+        ax.set_xlabel("mean window fraction over learning rows (1: every row)")
         ax.grid(alpha=0.3)
-    right.set_ylim(bottom=0)  # both from 0, so that a small difference looks small
-    violations = [p[5] for p in points if p[5] == p[5]]
-    violation_ax.set_ylim(0, 1.3 * max(violations + [0.01]))
+    age_ax.set_ylim(bottom=0)  # from 0, so that a small difference looks small
+    viol_ax.set_ylim(0, 1.3 * max([p[5] for p in points if p[5] == p[5]] + [0.01]))
+    fig.legend(*ret.get_legend_handles_labels(), loc="lower center", ncol=min(4, len(points)), fontsize=8)
     fig.suptitle(title)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.06 + 0.035 * ((len(points) - 1) // 4), 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
@@ -676,7 +751,7 @@ def noise_markdown(evaluations, runs_dir, block=10):
     table, _, _ = cells(load_runs(runs_dir))
     lines = [f"Evaluation noise against the seed-to-seed SD of final returns in `{runs_dir}`.", "",
              f"| run | step | episodes | eval seed | mean | per-episode std | s.e. of a {block}-episode mean | "
-             f"std of disjoint {block}-episode means | seed SD (pooled, dof) | share of seed variance |",
+             f"std of disjoint {block}-episode means | seed SD (pooled, dof) | share of seed variance [95 %] |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for e in evaluations:
         aggregation = AGGREGATION[e["env"]]
@@ -687,11 +762,24 @@ def noise_markdown(evaluations, runs_dir, block=10):
         se = r["std"] / np.sqrt(block)
         lines.append(f"| `{os.path.basename(e['run_dir'].rstrip('/'))}` | {e['step']} | {e['episodes']} | {e['seed']} | "
                      f"{r['mean']:.2f} | {r['std']:.2f} | {se:.2f} | {blocks.std(ddof=1):.2f} ({len(blocks)} blocks, "
-                     f"{blocks.min():.1f} to {blocks.max():.1f}) | {sd:.2f} ({dof}) | {se ** 2 / sd ** 2:.3g} |")
+                     f"{blocks.min():.1f} to {blocks.max():.1f}) | {sd:.2f} ({dof}) | {share_text(se ** 2 / sd ** 2, dof)} |")
     lines += ["", f"Returns are the {', '.join(sorted({AGGREGATION[e['env']] for e in evaluations}))} over agents. "
-              "The share is the variance of one block mean over the pooled seed variance of final returns."]
+              f"The s.e. of a {block}-episode mean is the per-episode std over sqrt({block}) (episodes independent); the "
+              "std of the evaluation's disjoint blocks beside it is the same quantity measured. The share is the "
+              "first squared over the pooled seed variance of final returns, with the 95 % interval that the pooled "
+              "variance's chi-square distribution (its dof) gives. A variance component cannot exceed 1; a share "
+              "near 1, or an interval that holds 1, is consistent with nearly all of the seed spread being "
+              "evaluation noise."]
     lines += shared_episode_lines(evaluations, runs_dir)
     return "\n".join(lines) + "\n"
+
+
+def share_text(share, dof):
+    """A variance share over a pooled variance of dof degrees of freedom, with its 95 % interval."""
+    if not dof:
+        return "nan"
+    low, high = share_interval(share, dof)
+    return f"{share:.3g} [{low:.3g}, {high:.3g}]"
 
 
 def shared_episode_lines(files, runs_dir):
@@ -911,34 +999,59 @@ def long_markdown(runs, ours, other, budgets, window, rise):
     return "\n".join(lines) + "\n"
 
 
-def plot_long(runs, names, path, window):
-    """Each configuration's mean evaluation curve (thin) and its {window}-evaluation running mean
-    (thick), with every seed's curve faint behind them."""
+def plot_long(runs, names, path, window, rise, budgets):
+    """Two panels. Left, the whole run: each configuration's mean evaluation curve with random play
+    and Simple Spread's scripted references. Right, zoomed to the running means: each
+    configuration's {window}-evaluation running mean of its mean curve (thick) with a band of ±1 std
+    over its seeds' running means, its plateau step (plateau_step, dashed) and the budgets (grey)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     env = runs[0]["env"]
     aggregation = AGGREGATION[env]
-    fig, ax = plt.subplots(figsize=(10, 4.8))
+    fig, (whole, zoom) = plt.subplots(1, 2, figsize=(15, 5.2), gridspec_kw=dict(width_ratios=[1, 1.6]))
+    low, high = np.inf, -np.inf
     for name in names:
         rs = [r for r in runs if r["replay"] == name]
         color = colour(name, set(names))
-        for r in rs:
-            ax.plot(*evaluations(r, aggregation), color=color, alpha=0.15, linewidth=0.8)
         steps, mean = mean_curve(rs, aggregation)
-        ax.plot(steps, mean, color=color, linewidth=0.8, alpha=0.7)
-        if len(mean) >= window:  # np.convolve's "valid" swaps its arguments when the data are shorter
-            smooth = np.convolve(mean, np.ones(window) / window, mode="valid")
-            ax.plot(steps[window - 1:], smooth, color=color, linewidth=2.2, label=f"{shown(name)} (n={len(rs)})")
-        else:
-            ax.plot([], [], color=color, linewidth=2.2, label=f"{shown(name)} (n={len(rs)}; fewer than {window} "
-                    "evaluations: no running mean)")
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel(f"evaluation return ({aggregation} over agents)")
-    draw_references(ax, env, random_reference(env))
-    ax.set_title(f"{env}: mean over seeds (thin), running mean of {window} evaluations (thick), seeds (faint)")
-    ax.legend(fontsize=8, loc="lower right")
-    ax.grid(alpha=0.3)
+        whole.plot(steps, mean, color=color, linewidth=1.0, label=f"{shown(name)} (n={len(rs)})")
+        if len(mean) < window:
+            zoom.plot([], [], color=color, linewidth=2.2, label=f"{shown(name)} (n={len(rs)}; fewer than {window} "
+                      "evaluations: no running mean)")
+            continue
+        kernel = np.ones(window) / window
+        smooth = np.convolve(mean, kernel, mode="valid")
+        seeds = np.array([np.convolve(evaluations(r, aggregation)[1][:len(mean)], kernel, mode="valid") for r in rs])
+        spread = seeds.std(axis=0, ddof=1) if len(rs) > 1 else np.zeros_like(smooth)
+        zoom.plot(steps[window - 1:], smooth, color=color, linewidth=2.2, label=f"{shown(name)} (n={len(rs)})")
+        zoom.fill_between(steps[window - 1:], smooth - spread, smooth + spread, color=color, alpha=0.18)
+        late = steps[window - 1:] >= budgets[0]  # the zoom is on the budgets compared, not the early rise
+        if late.any():
+            low, high = min(low, (smooth - spread)[late].min()), max(high, (smooth + spread)[late].max())
+        plateau = plateau_step(steps, mean, window, rise)
+        if plateau is not None:
+            zoom.axvline(plateau, color=color, linestyle="--", linewidth=1.2, label=f"{shown(name)}: plateau {plateau:,}")
+    for b in budgets:
+        zoom.axvline(b, color="grey", linestyle=":", linewidth=0.9)
+        zoom.text(b, 0.98, f" {b // 1000}k", transform=zoom.get_xaxis_transform(), ha="left", va="top",
+                  fontsize=8, color="grey")
+    draw_references(whole, env, random_reference(env))
+    if low < high:
+        pad = 0.15 * (high - low)
+        zoom.set_ylim(low - pad, high + pad)
+        zoom.set_xlim(left=budgets[0] - 0.1 * (max(budgets) - budgets[0]) if len(budgets) > 1 else None)
+    whole.set_title("mean over seeds, with random play and the references", fontsize=10)
+    band = "band: ±1 std over seeds" if max(len([r for r in runs if r["replay"] == n]) for n in names) > 1 else "one seed"
+    zoom.set_title(f"running mean of {window} evaluations; {band}; dashed: plateau (rise {rise:g}); "
+                   "grey: budgets", fontsize=10)
+    for ax in (whole, zoom):
+        ax.set_xlabel("environment steps")
+        ax.grid(alpha=0.3)
+    whole.set_ylabel(f"evaluation return ({aggregation} over agents)")
+    whole.legend(fontsize=7, loc="lower right")
+    zoom.legend(fontsize=8, loc="lower right")
+    fig.suptitle(f"{env}: where the curves flatten")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -985,7 +1098,7 @@ def long_main(argv):
     except ValueError as e:
         p.error(str(e))
     write_text(a.out, text)
-    plot_long(runs, [a.ours, a.other], a.out[:-3] + ".png", a.window)
+    plot_long(runs, [a.ours, a.other], a.out[:-3] + ".png", a.window, a.rise, budgets)
     print(text, end="")
     return a.out
 
@@ -1044,20 +1157,18 @@ def plot_arms(arms, env, path, title):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(10, 4.8))
-    for k, (name, curves) in enumerate(arms.items()):
+    for name, curves in arms.items():
         n = min(len(s) for s, _ in curves)
         steps, values = curves[0][0][:n], np.array([r[:n] for _, r in curves])
-        mean = values.mean(0)
-        ax.plot(steps, mean, color=f"C{k}", linewidth=1.4, label=f"{name} (n={len(curves)})")
-        if len(curves) > 1:
-            std = values.std(0, ddof=1)
-            ax.fill_between(steps, mean - std, mean + std, color=f"C{k}", alpha=0.2)
+        draw_curve(ax, steps, values, colour(name, set(arms)), f"{name} (n={len(curves)})", marker=None, linewidth=1.4)
     draw_references(ax, env, random_reference(env))
     ax.set_xlabel("environment steps (frames)")
     ax.set_ylabel(f"evaluation return ({AGGREGATION[env]} over agents)")
     ax.set_title(title, fontsize=10)
-    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), title="band: ±1 std over seeds",
-              title_fontsize=8)
+    several = max(len(curves) for curves in arms.values()) > 1
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), title_fontsize=8,
+              title="band: ±1 std over seeds" + ("; an arm of one seed has none" if several else "") if several
+              else "one seed an arm: no band")
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -6,17 +6,23 @@
     probability_of_improvement        P(a random seed of A beats one of B), and its bootstrap interval
     headline                          the paper's average improvement over the strongest baseline
     welch_power, detectable           what a design can see
+    share_interval                    a variance share's interval, from its pooled variance's chi-square
     shared_episodes_se                a final return's evaluation error when its evaluations share episodes
     block_means                       disjoint block means, for an evaluation's own noise
     plateau_step                      where a learning curve stops rising
 """
 
+import functools
+import itertools
+
 import numpy as np
-from scipy import stats
+from scipy import special, stats
 
 LEVEL = 0.95
-RESAMPLES = 4000
+RESAMPLES = 40_000  # a printed interval's ends move by about 0.05 (in %) from one bootstrap seed to another
+EXACT_BOOTSTRAP_SEEDS = 10  # 92 378 multisets of 10 seeds: enumerated in well under a second
 MIN_SEEDS = 5  # fewer seeds a side: means only, no interval or test
+POWER_DRAWS = 400_000  # welch_power's simulated designs: Monte-Carlo s.e. at most 0.0008
 MIN_IQM_SEEDS = 4  # trim_mean(x, 0.25) trims nothing below 4 seeds: the "IQM" would be the mean
 
 
@@ -27,12 +33,25 @@ def iqm(x, axis=-1):
 
 
 def iqm_interval(x, rng, level=LEVEL):
-    """A percentile bootstrap interval of the IQM, resampling seeds (one stratum: one task)."""
-    x = np.asarray(x, float)
-    if len(x) < 2:
+    """A percentile bootstrap interval of the IQM, resampling seeds (one stratum: one task). Up to
+    EXACT_BOOTSTRAP_SEEDS seeds the bootstrap distribution is enumerated (every multiset of n seeds,
+    with its multinomial probability), so the interval has no Monte-Carlo error; above, RESAMPLES draws."""
+    x = np.sort(np.asarray(x, float))
+    n = len(x)
+    if n < 2:
         return float("nan"), float("nan")
-    resampled = iqm(x[rng.integers(0, len(x), (RESAMPLES, len(x)))])
-    return tuple(np.quantile(resampled, [(1 - level) / 2, (1 + level) / 2]))
+    if n > EXACT_BOOTSTRAP_SEEDS:
+        return tuple(np.quantile(iqm(x[rng.integers(0, n, (RESAMPLES, n))]), [(1 - level) / 2, (1 + level) / 2]))
+    picks = np.array(list(itertools.combinations_with_replacement(range(n), n)))  # (M, n), each row ascending
+    counts = (picks[:, :, None] == np.arange(n)).sum(axis=1)
+    weights = np.exp(special.gammaln(n + 1) - special.gammaln(counts + 1).sum(axis=1) - n * np.log(n))
+    cut = int(0.25 * n)  # as iqm: the sorted resample's middle
+    values = x[picks][:, cut:n - cut].mean(axis=1)
+    order = np.argsort(values, kind="stable")
+    cdf = np.cumsum(weights[order])
+    low, high = (values[order][min(np.searchsorted(cdf, q * cdf[-1]), len(cdf) - 1)]
+                 for q in ((1 - level) / 2, (1 + level) / 2))
+    return float(low), float(high)
 
 
 def welch(a, b, level):
@@ -57,22 +76,38 @@ def probability_of_improvement(a, b):
 
 
 def improvement_interval(a, b, level, rng):
-    """A percentile bootstrap interval of P(A > B), each group resampled apart."""
+    """A percentile bootstrap interval of P(A > B), each group resampled apart: a resample's P(A > B)
+    is c_a W c_b / (n_a n_b), c the resample's count of each seed and W the pairs' wins (1, 1/2, 0)."""
     a, b = np.asarray(a, float), np.asarray(b, float)
-    ra, rb = a[rng.integers(0, len(a), (RESAMPLES, len(a)))], b[rng.integers(0, len(b), (RESAMPLES, len(b)))]
-    p = ((ra[:, :, None] > rb[:, None, :]) + 0.5 * (ra[:, :, None] == rb[:, None, :])).mean(axis=(1, 2))
+    wins = (a[:, None] > b[None, :]) + 0.5 * (a[:, None] == b[None, :])
+    counts = lambda n: resample_counts(n, rng)
+    p = ((counts(len(a)) @ wins) * counts(len(b))).sum(axis=1) / (len(a) * len(b))
     return tuple(np.quantile(p, [(1 - level) / 2, (1 + level) / 2]))
+
+
+def resample_counts(n, rng):
+    """RESAMPLES bootstrap resamples of n values, as how often each value is drawn: (RESAMPLES, n)."""
+    draws = rng.integers(0, n, (RESAMPLES, n)) + n * np.arange(RESAMPLES)[:, None]
+    return np.bincount(draws.ravel(), minlength=RESAMPLES * n).reshape(RESAMPLES, n)
 
 
 def holm_levels(pvalues, level=LEVEL):
     """Holm's step-down correction for m comparisons: each one's adjusted p-value and the confidence
-    level of its corrected interval (1 - alpha / (m - rank), rank 0 for the smallest p)."""
+    level of an interval that agrees with it. A comparison the procedure rejects at step r (rank r
+    among the p-values, 0 for the smallest) gets 1 - alpha / (m - r), which excludes 0 since its p is
+    below alpha / (m - r); every comparison from the step where it stops on gets that step's level,
+    1 - alpha / (m - stop), which includes 0 since its p is at least alpha / (m - stop). Tied p-values
+    share the level of the first of them, so the order of the input changes nothing."""
+    pvalues = np.asarray(pvalues, float)
     m, alpha = len(pvalues), 1 - level
     order = np.argsort(pvalues, kind="stable")
-    adjusted, levels, running = np.empty(m), np.empty(m), 0.0
-    for rank, i in enumerate(order):
+    ranks = np.searchsorted(pvalues[order], pvalues[order], side="left")  # the first rank of each tie
+    adjusted, levels, running, stop = np.empty(m), np.empty(m), 0.0, m
+    for rank, i in zip(ranks, order):
         running = max(running, min(1.0, (m - rank) * pvalues[i]))
-        adjusted[i], levels[i] = running, 1 - alpha / (m - rank)
+        if stop == m and not running < round(alpha, 12):  # 1 - 0.95 is 0.05 plus rounding
+            stop = rank
+        adjusted[i], levels[i] = running, 1 - alpha / (m - min(rank, stop))
     return adjusted, levels
 
 
@@ -138,29 +173,40 @@ def headline(groups, rng, level=LEVEL):
 
 def welch_power(diff, sd, n_a, n_b, level=LEVEL):
     """The power of a two-sided Welch test at 1 - level to detect a true difference `diff` when both
-    groups have standard deviation sd: the noncentral t with Welch-Satterthwaite's degrees of freedom."""
-    se = sd * np.sqrt(1 / n_a + 1 / n_b)
-    dof = (1 / n_a + 1 / n_b) ** 2 / (1 / (n_a ** 2 * (n_a - 1)) + 1 / (n_b ** 2 * (n_b - 1)))
-    t = stats.t.ppf(1 - (1 - level) / 2, dof)
-    delta = abs(diff) / se
-    upper, lower = stats.nct.sf(t, dof, delta), stats.nct.cdf(-t, dof, delta)
-    # scipy's noncentral t returns nan far in its tails: the lower tail is then ~0, the upper ~ normal's
-    upper = stats.norm.sf(t - delta) if np.isnan(upper) else upper
-    return float(upper + (0.0 if np.isnan(lower) else lower))
+    groups are normal with standard deviation sd, by simulation: Welch's t with its own
+    Welch-Satterthwaite degrees of freedom in every simulated design, as the test is run. (A noncentral
+    t with one fixed df misstates it for small groups: 0.095 instead of 0.046 at 2 vs 2.) The designs
+    come from a fixed seed, so the answer is a deterministic function of its arguments; its Monte-Carlo
+    s.e. is at most 0.0008."""
+    noise, critical = simulated_welch_designs(n_a, n_b, level)
+    return float(np.mean(np.abs(abs(diff) / sd + noise) > critical))
+
+
+@functools.lru_cache(maxsize=16)
+def simulated_welch_designs(n_a, n_b, level):
+    """POWER_DRAWS simulated designs of n_a vs n_b normal values of SD 1, as sufficient statistics:
+    (the error of the difference of means, the |difference| at which Welch's test rejects), (draws,) each."""
+    rng = np.random.default_rng(0)
+    noise = rng.standard_normal(POWER_DRAWS) * np.sqrt(1 / n_a + 1 / n_b)
+    va = rng.chisquare(n_a - 1, POWER_DRAWS) / (n_a - 1) / n_a  # each mean's estimated variance
+    vb = rng.chisquare(n_b - 1, POWER_DRAWS) / (n_b - 1) / n_b
+    dof = (va + vb) ** 2 / (va ** 2 / (n_a - 1) + vb ** 2 / (n_b - 1))
+    return noise, stats.t.ppf(1 - (1 - level) / 2, dof) * np.sqrt(va + vb)
 
 
 def detectable(sd, n_a, n_b, level=LEVEL, power=0.8):
-    """The smallest true difference a two-sided Welch test detects with the given power; inf if none
-    does within 1000 standard errors (tiny groups)."""
-    from scipy import optimize
+    """The smallest true difference a two-sided Welch test detects with the given power (to 1e-4 sd,
+    by bisection on welch_power); inf if none does within 1000 standard errors (tiny groups)."""
     se = sd * np.sqrt(1 / n_a + 1 / n_b)
-    gap = lambda d: welch_power(d, sd, n_a, n_b, level) - power
-    high = 8 * se  # power is about 1 by 8 standard errors, unless the groups are tiny
-    while not gap(high) > 0:
-        high *= 2
+    low, high = 0.0, 8 * se  # power is about 1 by 8 standard errors, unless the groups are tiny
+    while welch_power(high, sd, n_a, n_b, level) < power:
+        low, high = high, 2 * high
         if high > 1000 * se:
             return float("inf")
-    return float(optimize.brentq(gap, 1e-9 * se, high))
+    while high - low > 1e-4 * sd:
+        mid = (low + high) / 2
+        low, high = (low, mid) if welch_power(mid, sd, n_a, n_b, level) >= power else (mid, high)
+    return float(high)
 
 
 def shared_episodes_se(sigma, episodes, k, within_sd):
@@ -172,6 +218,12 @@ def shared_episodes_se(sigma, episodes, k, within_sd):
     evaluations are independent, sigma / sqrt(episodes) when they repeat one policy."""
     rho = float(np.clip(1 - episodes * within_sd ** 2 / sigma ** 2, 0.0, 1.0))
     return rho, float(sigma * np.sqrt((1 + (k - 1) * rho) / (k * episodes)))
+
+
+def share_interval(share, dof, level=LEVEL):
+    """The confidence interval of v / sigma^2, given share = v / s^2 with s^2 a pooled variance of dof
+    degrees of freedom (dof s^2 / sigma^2 is chi-square with dof): (low, high)."""
+    return tuple(float(share * stats.chi2.ppf(q, dof) / dof) for q in ((1 - level) / 2, (1 + level) / 2))
 
 
 def block_means(returns, block):
@@ -191,9 +243,11 @@ def plateau_step(steps, values, window, rise):
     values = np.asarray(values, float)
     if len(values) < window:
         return None
-    smooth = np.convolve(values, np.ones(window) / window, mode="valid")  # smooth[j] ends at j + window - 1
-    later_best = np.maximum.accumulate(smooth[::-1])[::-1]  # the highest smoothed value from j on
-    j = int(np.argmax(later_best - smooth <= rise))  # the first j that holds (the last one always does)
-    if len(smooth) - 1 - j < window:
+    # window sums, not means, each added in the same order: a tie between two windows of integers
+    # stays a tie (a running mean's rounding can break it either way)
+    sums = np.lib.stride_tricks.sliding_window_view(values, window).sum(axis=1)  # sums[j] ends at j + window - 1
+    later_best = np.maximum.accumulate(sums[::-1])[::-1]  # the highest window sum from j on
+    j = int(np.argmax((later_best - sums) / window <= rise))  # the first j that holds (the last one always does)
+    if len(sums) - 1 - j < window:
         return None
     return int(steps[j + window - 1])

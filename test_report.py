@@ -11,6 +11,7 @@ import sys
 
 import numpy as np
 import pytest
+from scipy import stats as sp_stats
 
 import report
 import run
@@ -264,7 +265,9 @@ def test_tradeoff_points_by_hand_and_the_figure_only_when_a_window_binds(tmp_pat
     points = {p[0]: p for p in report.tradeoff_points(report.load_runs(tmp_path / "runs"), "spread")}
     name, fraction, value, (low, high), age, violation = points["pcper quantile f=0.2"]
     assert fraction == pytest.approx(0.2) and age == 10 and violation == pytest.approx(0.03)
-    assert value == pytest.approx(np.mean([-12, -14, -19])) and np.isnan(low) and np.isnan(high)  # 3 seeds
+    finals = np.array([-12, -14, -19])
+    half = sp_stats.t.ppf(0.975, 2) * finals.std(ddof=1) / np.sqrt(3)  # the mean's 95 % t interval
+    assert value == pytest.approx(finals.mean()) and (low, high) == pytest.approx((finals.mean() - half, finals.mean() + half))
     assert points["per"][1] == 1.0 and np.isnan(points["per"][5]) and points["per"][4] == 40
     out = report.write_report(str(tmp_path / "runs"), str(tmp_path / "out"))
     assert "tradeoff.png" in os.listdir(out)
@@ -366,7 +369,11 @@ def test_noise_sets_the_evaluation_s_spread_beside_the_pooled_seed_sd(tmp_path):
     row = next(line for line in out.read_text().splitlines() if "spread__per__9__x" in line)
     se, pooled = std / np.sqrt(10), np.sqrt((2 * 4 + 2 * 1) / 4)
     assert (f"| 2000 | 20 | 9 | 1.00 | {std:.2f} | {se:.2f} | {np.sqrt(2):.2f} (2 blocks, 0.0 to 2.0) | "
-            f"{pooled:.2f} (4) | {se ** 2 / pooled ** 2:.3g} |") in row
+            f"{pooled:.2f} (4) | {se ** 2 / pooled ** 2:.3g} [") in row
+    share, (low, high) = se ** 2 / pooled ** 2, [float(c) for c in row.split("[")[1].split("]")[0].split(", ")]
+    # the pooled variance has 4 dof: 4 s^2 / sigma^2 is chi-square(4), whose 2.5 % and 97.5 % points are
+    # 0.4844 and 11.143
+    assert (low, high) == pytest.approx((share * 0.4844 / 4, share * 11.143 / 4), rel=5e-3)  # 3 digits printed
 
 
 def test_long_finds_each_plateau_and_the_order_at_each_budget(tmp_path, capsys):
@@ -425,7 +432,7 @@ def test_every_committed_table_recomputes_from_the_committed_runs(study, monkeyp
     ("results/hopper_noise/noise.md", ["noise", *sorted(glob.glob(os.path.join(HERE, "results/hopper_noise/*.json"))),
                                        "--seeds-from", "results/hopper_window/runs"]),
     ("results/eval_noise/noise_confirm.md", ["noise", *sorted(glob.glob(os.path.join(HERE, "results/eval_noise/*.json"))),
-                                             "--seeds-from", "results/spread_confirm/runs"]),
+                                             "--seeds-from", "results/spread_confirm/runs", "--block", "100"]),
     ("results/spread_confirm/confirm.md", ["confirm", "results/spread_confirm/runs", "--ours", "pcper quantile f=0.2",
                                            "--primary", "per", "--secondary", "uniform", "--curve"]),
     ("results/spread_long/long.md", ["long", "results/spread_long/runs", "--ours", "pcper quantile f=0.2", "--other",
@@ -640,3 +647,100 @@ def test_every_headline_interval_the_readmes_quote_is_in_a_committed_table():
     for gain, low, high in quoted:
         text = f"{gain} % [{low}, {high}]".replace("−", "-")
         assert text in tables, text
+
+
+def test_every_signed_interval_the_readmes_quote_is_in_a_committed_report():
+    # a difference's interval is printed with both signs, [-0.83, +0.40]: each one quoted must be in a
+    # committed report, so that regenerating a report cannot leave a stale number in the prose
+    import re
+    reports = "".join(open(p).read() for p in glob.glob(os.path.join(HERE, "results", "**", "*.md"), recursive=True)
+                      if not p.endswith("README.md"))
+    pattern = re.compile(r"\[[+−-]\d+\.\d+, [+−-]\d+\.\d+\]")
+    quoted = {m.group().replace("−", "-") for path in ("README.md", "results/README.md")
+              for m in pattern.finditer(open(os.path.join(HERE, path)).read())}
+    assert len(quoted) >= 10
+    assert sorted(q for q in quoted if q not in reports) == []
+
+
+def saved_figures(monkeypatch):
+    """Every figure savefig is called on, kept open for the test to read (nothing is written)."""
+    import matplotlib.figure
+    figures = []
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", lambda fig, path, **kw: figures.append(fig))
+    return figures
+
+
+def test_a_configuration_has_one_colour_in_every_figure_and_none_is_a_references():
+    windows = ["pcper quantile f=0.2", "pc quantile f=0.2", "pcper consistency", "pcper quantile f=0.05"]
+    for name in list(run.STRATEGIES) + windows:
+        assert report.colour(name, {name}) == report.colour(name, set(run.STRATEGIES) | set(windows))
+        assert report.colour(name, {name}) not in ("black", "grey", "#000000", "#808080")
+    # names the palette does not know still differ within a figure, and keep their colour where
+    # no other configuration of the figure asks for it
+    arms = [f"uniform arm {k}" for k in range(12)]
+    assert len({report.colour(a, set(arms)) for a in arms}) == 12
+    assert report.colour("uniform gamma=0.95", {"uniform gamma=0.95", "uniform"}) == \
+        report.colour("uniform gamma=0.95", {"uniform gamma=0.95"})
+
+
+def test_many_configurations_get_a_panel_each_beside_the_baselines(tmp_path, monkeypatch):
+    figures = saved_figures(monkeypatch)
+    names = ["uniform", "per"] + [f"pcper quantile f={f}" for f in (0.05, 0.1, 0.2, 0.3, 0.5)]
+    for name in names:
+        for seed in range(2):
+            fake_run(tmp_path, "spread", "pcper" if "f=" in name else name, seed, [-30, -20 - seed],
+                     name=f"{name}__{seed}".replace(" ", "_"), **({"controller": "quantile",
+                     "window_frac": float(name.split("f=")[1])} if "f=" in name else {}))
+    runs = report.load_runs(tmp_path)
+    present = sorted({r["replay"] for r in runs})
+    report.plot_curves(runs, "spread", present, tmp_path / "c.png", "many")
+    panels = [ax for ax in figures[-1].axes if ax.axison]
+    assert len(panels) == 5  # one per window; uniform and per thin in each
+    for ax in panels:
+        labels = [l.get_label() for l in ax.lines]
+        assert "uniform (n=2)" in labels and "per (n=2)" in labels
+        assert any(t.get_visible() for t in ax.get_xticklabels())  # a panel with none below keeps its steps
+
+
+def test_a_one_seed_figure_does_not_promise_a_band(tmp_path, monkeypatch):
+    figures = saved_figures(monkeypatch)
+    fake_run(tmp_path, "spread", "uniform", 0, [-30, -20])
+    fake_run(tmp_path, "spread", "pcper", 0, [-30, -20], window=0.2)
+    runs = report.load_runs(tmp_path)
+    report.plot_curves(runs, "spread", ["uniform", "pcper"], tmp_path / "c.png", "one seed")
+    assert figures[-1].axes[0].get_legend().get_title().get_text() == "one seed: no band"
+    report.plot_diagnostics(runs, "spread", tmp_path / "d.png")
+    assert "one seed a configuration" in figures[-1]._suptitle.get_text()
+    # every data panel keeps its step labels, the drift panel among them
+    data = [ax for ax in figures[-1].axes if ax.axison]
+    assert len(data) == 6 and all(ax.get_xlabel() == "environment steps" or ax in data[:3] for ax in data)
+    assert all(any(t.get_visible() for t in ax.get_xticklabels()) for ax in data)
+
+
+def test_configurations_at_one_window_fraction_are_drawn_apart():
+    xs = report.spread_apart([1.0, 1.0, 1.0, 0.2, 0.5])
+    assert len(set(np.round(xs, 6))) == 5 and xs[3] == 0.2 and xs[4] == 0.5
+    assert np.mean(xs[:3]) == pytest.approx(1.0)  # the group stays centred on its fraction
+
+
+def test_the_long_figure_marks_plateaus_budgets_and_references(tmp_path, monkeypatch):
+    figures = saved_figures(monkeypatch)
+    for seed in range(2):
+        fake_run(tmp_path, "spread", "per", seed, list(np.minimum(np.arange(40), 20) * 0.5 - 30 + seed))
+        fake_run(tmp_path, "spread", "uniform", seed, list(np.minimum(np.arange(40), 10) * 0.5 - 30 + seed))
+    runs = report.load_runs(tmp_path)
+    report.plot_long(runs, ["per", "uniform"], tmp_path / "l.png", 5, 0.5, [2000, 4000])
+    whole, zoom = figures[-1].axes
+    labels = [l.get_label() for l in zoom.lines]
+    assert sum("plateau" in l for l in labels) == 2
+    plateau = report.plateau_step(*report.mean_curve([r for r in runs if r["replay"] == "per"], "mean"), 5, 0.5)
+    assert plateau is not None and f"per: plateau {plateau:,}" in labels
+    assert any(l.startswith("random play") or l.startswith("scripted") for l in [x.get_label() for x in whole.lines])
+    assert len(zoom.collections) == 2  # a band per configuration
+
+
+def test_the_cost_figure_is_drawn_from_the_committed_table():
+    import bench
+    curves = bench.overhead_curves(open(os.path.join(HERE, "results", "cost.md")).read())
+    assert sorted(curves) == [3, 6] and dict(curves[3]["pcper"])[1e6] == pytest.approx(0.086)
+    assert [x for x, _ in curves[6]["uniform"]] == [1e4, 1e5, 1e6]  # 5e6 rows at 6 agents were skipped
