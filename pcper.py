@@ -450,9 +450,11 @@ class LadderIndex:
         while sizes[-1] > TOP:
             sizes.append(-(-sizes[-1] // FAN))
         self._mass = [np.zeros(sizes[l + 1] * FAN if l + 1 < len(sizes) else sizes[l]) for l in range(len(sizes))]
-        # per block, the summed priority of its rows in buckets <= k, for every bucket k (block-major):
-        # a block's window mass at any level is one read, and a block is summed from its rows alone
-        self._bucket_cum = np.zeros((len(self._mass[0]), self._n_buckets + 1))
+        # per block and bucket, the summed priority of the block's rows in that bucket (block-major):
+        # a block is summed from its rows alone, and its window mass is its buckets <= the window's
+        self._bucket_mass = np.zeros((len(self._mass[0]), self._n_buckets + 1))
+        width = self._n_buckets + 1  # a block's first cell in _rebuild's bincount, per block
+        self._cells = (np.arange(n_blocks) * width).astype(np.int32 if n_blocks * width < 2**31 else np.int64)[:, None]
         self._window_level = ladder.R if ladder is not None else 0  # the bucket index the window mass is at
         # PER weights' normaliser needs the window's minimum priority: per bucket and block, exact
         self._block_min = np.full((self._n_buckets + 1, n_blocks), np.inf) if per_weights else None
@@ -484,9 +486,8 @@ class LadderIndex:
         self.bucket[row], self.priority[row] = bucket, priority
         self._used = max(self._used, block + 1)
         rows = slice(block * FAN, block * FAN + FAN)
-        cum = np.cumsum(np.bincount(self.bucket[rows], self.priority[rows].astype(np.float64),
-                                    self._bucket_cum.shape[1]))
-        self._bucket_cum[block], self._mass[0][block] = cum, cum[self._window_level]
+        mass = np.bincount(self.bucket[rows], self.priority[rows].astype(np.float64), self._bucket_mass.shape[1])
+        self._bucket_mass[block], self._mass[0][block] = mass, mass[:self._window_level + 1].sum()
         node = block
         for below, above in zip(self._mass, self._mass[1:]):
             node //= FAN
@@ -511,13 +512,13 @@ class LadderIndex:
         rows stored now: a priority that dwarfed its block-mates leaves no residue once it is gone
         (sums kept by adding deltas lose the smaller rows' share for good). set_one does the same
         arithmetic for one block."""
-        rows = blocks[:, None] * FAN + np.arange(FAN)
-        width = self._bucket_cum.shape[1]
-        cells = (np.arange(len(blocks))[:, None] * width + self.bucket[rows]).ravel()
-        # float32 to float64 is exact; a cell sums at most FAN values, in row order, afresh
-        mass = np.bincount(cells, self.priority[rows].ravel().astype(np.float64), len(blocks) * width)
-        cum = np.cumsum(mass.reshape(-1, width), axis=1)
-        self._bucket_cum[blocks], self._mass[0][blocks] = cum, cum[:, self._window_level]
+        k, width = len(blocks), self._bucket_mass.shape[1]
+        # a block's rows are one row of the (blocks, FAN) views: take() gathers them without 2-D indexing
+        cells = self.bucket.reshape(-1, FAN).take(blocks, axis=0) + self._cells[:k]
+        weight = self.priority.reshape(-1, FAN).take(blocks, axis=0).astype(np.float64)  # exact
+        # a cell sums at most FAN values, in row order, afresh
+        mass = np.bincount(cells.ravel(), weight.ravel(), k * width).reshape(k, width)
+        self._bucket_mass[blocks], self._mass[0][blocks] = mass, mass[:, :self._window_level + 1].sum(axis=1)
         for below, above in zip(self._mass, self._mass[1:]):
             blocks = _distinct(blocks // FAN)
             above[blocks] = below.reshape(-1, FAN)[blocks].sum(axis=1)
@@ -600,7 +601,7 @@ class LadderIndex:
     def _move_window(self, level):
         """Put the window mass at bucket index `level`: each block's sum of its buckets <= level,
         and every parent summed afresh from its children."""
-        self._mass[0][:self._used] = self._bucket_cum[:self._used, level]
+        self._mass[0][:self._used] = self._bucket_mass[:self._used, :level + 1].sum(axis=1)
         for below, above in zip(self._mass, self._mass[1:]):
             n = len(below) // FAN
             above[:n] = below.reshape(n, FAN).sum(axis=1)
@@ -648,32 +649,28 @@ class LadderIndex:
     # --- checkpoints ----------------------------------------------------------------------------
 
     def arrays(self, n):
-        """What the stored rows occupy: past their blocks every sum is zero, so a checkpoint's size
-        follows the rows stored, not the capacity."""
+        """What a checkpoint needs: the stored rows' priorities and buckets (restore sums them again),
+        and the minima; its size follows the rows stored, not the capacity."""
         used = -(-n // FAN)
         out = dict(priority=self.priority[:n], bucket=self.bucket[:n], count=self._count,
-                   bucket_cum=self._bucket_cum[:used], window_level=np.int64(self._window_level))
-        out.update({f"mass{l}": m[:-(-used // FAN ** l)] for l, m in enumerate(self._mass)})
+                   window_level=np.int64(self._window_level))
         if self._block_min is not None:
             out.update(block_min=self._block_min[:, :used], bucket_min=self._bucket_min)
         return out
 
     def restore(self, f, n):
+        """The rows' priorities and buckets from a checkpoint; every sum is summed again from them, by
+        the arithmetic that kept it, so it comes back to the bit (files that also hold sums: ignored)."""
         self.priority[:n], self.bucket[:n], self._count[:] = f["priority"], f["bucket"], f["count"]
-        if "bucket_cum" in f:
-            self._bucket_cum[:len(f["bucket_cum"])] = f["bucket_cum"]
-        else:  # a buffer saved before the cumulative sums: per-bucket sums, summed along
-            self._bucket_cum[:len(f["bucket_mass"])] = np.cumsum(f["bucket_mass"], axis=1)
-        for l, m in enumerate(self._mass):
-            saved = f[f"mass{l}"]
-            m[:len(saved)] = saved
         if self._block_min is not None:
             block_min = f["block_min"]
             self._block_min[:, :block_min.shape[1]], self._bucket_min[:] = block_min, f["bucket_min"]
         self._window_level, self._used = int(f["window_level"]), -(-n // FAN)
+        if self._used:
+            self._rebuild(np.arange(self._used))
 
     def nbytes(self):
-        arrays = [self.priority, self.bucket, self._count, self._bucket_cum, *self._mass]
+        arrays = [self.priority, self.bucket, self._count, self._bucket_mass, self._cells, *self._mass]
         return sum(a.nbytes for a in arrays + ([self._block_min] if self._block_min is not None else []))
 
 

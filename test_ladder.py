@@ -68,15 +68,19 @@ def test_descent_is_the_inverse_cdf_at_every_depth(capacity, depth):
     np.testing.assert_allclose(index.probabilities(0, capacity), flat / flat.sum(), rtol=1e-12)
 
 
-def test_one_row_writes_keep_every_level_in_step():
-    index = LadderIndex(THREE_LEVELS, None, None, per_weights=False)
+@pytest.mark.parametrize("windowed", [False, True])
+def test_one_row_writes_keep_every_level_in_step(windowed):
+    ladder = Ladder(0.04, 3.0) if windowed else None
+    drift = np.random.default_rng(4).uniform(0, 0.5, THREE_LEVELS).astype(np.float32) if windowed else None
+    index = LadderIndex(THREE_LEVELS, ladder, drift, per_weights=False)
     rows, priority = scattered(THREE_LEVELS, 60, seed=5)
     for r, p in zip(rows, priority):  # one add at a time, as every environment step does
         index.set_one(int(r), p)
-    midpoint_check(index, rows, priority)
-    other = LadderIndex(THREE_LEVELS, None, None, per_weights=False)
+    if not windowed:
+        midpoint_check(index, rows, priority)
+    other = LadderIndex(THREE_LEVELS, ladder, drift, per_weights=False)
     other.set(rows, priority)  # one write of every row: the same sums to the last bit
-    np.testing.assert_array_equal(index._bucket_cum, other._bucket_cum)
+    np.testing.assert_array_equal(index._bucket_mass, other._bucket_mass)
     for mine, theirs in zip(index._mass, other._mass):
         np.testing.assert_array_equal(mine, theirs)
 
@@ -109,7 +113,7 @@ def test_sums_are_exact_after_spikes_and_their_return(seed, steps):
         index._move_window(ladder.R - 2 + level_step)  # the window moves between writes, as zeta does
     index.set(np.arange(capacity), base)  # every spike has gone
     other = fresh_sums(index, capacity, drift, ladder, written)
-    np.testing.assert_array_equal(index._bucket_cum, other._bucket_cum)
+    np.testing.assert_array_equal(index._bucket_mass, other._bucket_mass)
     for mine, theirs in zip(index._mass, other._mass):
         np.testing.assert_array_equal(mine, theirs)
     level = index._window_level
