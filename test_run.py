@@ -773,3 +773,30 @@ def test_evaluate_refuses_an_unwritable_out_before_its_episodes(tmp_path, capsys
 def test_report_out_naming_a_run_folder_is_refused(capsys, finished):
     assert "is a run folder" in fails(capsys, ["report", os.path.dirname(finished), "--out", finished])
     assert "--random /nowhere: not a folder" in fails(capsys, ["report", os.path.dirname(finished), "--random", "/nowhere"])
+
+
+def test_the_progress_bar_gives_no_estimate_in_the_warm_up_and_the_learning_rate_after(tmp_path, monkeypatch):
+    import tqdm
+    seen = []  # (updates so far, bar_format, initial, start_t) at each update
+
+    class Bar:
+        def __init__(self, total, initial, bar_format=None, **kw):
+            self.n, self.initial, self.bar_format, self.start_t = initial, initial, bar_format, 0.0
+
+        def update(self, k):
+            self.n += k
+            seen.append((self.n, self.bar_format, self.initial, self.start_t))
+
+        def set_postfix_str(self, *a, **kw):
+            pass
+
+        def close(self):
+            pass
+    monkeypatch.setattr(tqdm, "tqdm", Bar)
+    flags = [f for f in TINY if f != "--no-progress"]
+    run.main(["--env", "spread", "--replay", "uniform", "--steps", "60", "--seed", "0", *flags, "--runs-dir", str(tmp_path)])
+    warm = [s for s in seen if s[0] <= 40]
+    learning = [s for s in seen if s[0] > 41]
+    assert len(warm) == 40 and all("warm-up" in f and "remaining" not in f for _, f, _, _ in warm)
+    # from the first learning step on: tqdm's own format (rate and estimate), counted from step 40
+    assert learning and all(f is None and initial == 40 and start > 0 for _, f, initial, start in learning)
