@@ -172,15 +172,19 @@ PALETTE = {"uniform": "#0072B2", "per": "#E69F00", "is": "#56B4E9", "refer": "#9
            "pcper": "#CC79A7", "pcper quantile f=0.2": "#882255", "pc quantile f=0.2": "#117733",
            "pcper quantile f=0.05": "#D55E00", "pcper quantile f=0.5": "#44AA99", "pcper consistency": "#332288",
            "pcper quantile f=0.25": "#AA4499", "pcper quantile f=0.25 round-robin refresh": "#DDCC77",
-           "pcper zeta_target=2": "#88CCEE"}
-OTHER_COLOURS = ["#332288", "#88CCEE", "#44AA99", "#117733", "#999933", "#DDCC77", "#CC6677", "#882255",
-                 "#AA4499", "#D55E00", "#009E73", "#CC79A7", "#E69F00", "#56B4E9", "#0072B2"]
+           "pcper zeta_target=2": "#88CCEE",
+           # the settings study's arms, and the peer drawn beside our learner
+           "uniform gamma=0.95": "#EE6677", "uniform critic LayerNorm": "#AA3377", "uniform actor_lr=0.0003": "#66CCEE",
+           "uniform batch=1024": "#CCBB44", "uniform alpha=0.01 fixed": "#BBCC33", "uniform shared actor": "#EE8866",
+           "BenchMARL MASAC": "#228833"}
+# for configurations PALETTE does not name: none of its colours, so that none reads as one of its own
+OTHER_COLOURS = ["#4477AA", "#77AADD", "#99DDFF", "#FFAABB", "#AAAA00", "#CC6677", "#44BB99", "#EEDD88"]
 
 
 def colour(name, names):
     """A configuration's colour: its own in PALETTE, the same in every figure; any other configuration
     gets one fixed by its name (a checksum into OTHER_COLOURS), moved on to the next colour only where
-    another configuration of the same figure (names) has it already."""
+    another configuration of the same figure (names) has it already (past eight such, they repeat)."""
     if name in PALETTE:
         return PALETTE[name]
     taken = {PALETTE[n] for n in names if n in PALETTE}
@@ -1165,10 +1169,10 @@ def plot_arms(arms, env, path, title):
     ax.set_xlabel("environment steps (frames)")
     ax.set_ylabel(f"evaluation return ({AGGREGATION[env]} over agents)")
     ax.set_title(title, fontsize=10)
-    several = max(len(curves) for curves in arms.values()) > 1
-    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), title_fontsize=8,
-              title="band: ±1 std over seeds" + ("; an arm of one seed has none" if several else "") if several
-              else "one seed an arm: no band")
+    seeds = [len(curves) for curves in arms.values()]
+    title = ("one seed an arm: no band" if max(seeds) == 1 else
+             "band: ±1 std over seeds" + ("; an arm of one seed has none" if min(seeds) == 1 else ""))
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), title_fontsize=8, title=title)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

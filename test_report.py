@@ -677,8 +677,10 @@ def test_a_configuration_has_one_colour_in_every_figure_and_none_is_a_references
         assert report.colour(name, {name}) not in ("black", "grey", "#000000", "#808080")
     # names the palette does not know still differ within a figure, and keep their colour where
     # no other configuration of the figure asks for it
-    arms = [f"uniform arm {k}" for k in range(12)]
-    assert len({report.colour(a, set(arms)) for a in arms}) == 12
+    assert not set(report.OTHER_COLOURS) & set(report.PALETTE.values())
+    assert len(set(report.PALETTE.values())) == len(report.PALETTE)
+    arms = [f"uniform arm {k}" for k in range(len(report.OTHER_COLOURS))]
+    assert len({report.colour(a, set(arms)) for a in arms}) == len(arms)
     assert report.colour("uniform gamma=0.95", {"uniform gamma=0.95", "uniform"}) == \
         report.colour("uniform gamma=0.95", {"uniform gamma=0.95"})
 
