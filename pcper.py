@@ -86,6 +86,7 @@ FAN = 32  # rows per block, and children per node of the ladder index's hierarch
 MAX_RUNGS = 1023  # the ladder's size limit: the ladder index keeps a sum per block and rung
 TOP = 4096  # the hierarchy stops once a level has at most this many nodes (one cumsum draws there)
 REDRAWS = 8  # rounds of redrawing the ladder's rare draws that rounding lands outside the window
+SCATTERED = 4 * FAN  # a ladder write of at most this many rows rebuilds its blocks without removing repeats
 _TINY, _HUGE = float(np.finfo(np.float32).tiny), float(np.finfo(np.float32).max)  # priorities are float32
 
 
@@ -453,8 +454,9 @@ class LadderIndex:
         # per block and bucket, the summed priority of the block's rows in that bucket (block-major):
         # a block is summed from its rows alone, and its window mass is its buckets <= the window's
         self._bucket_mass = np.zeros((len(self._mass[0]), self._n_buckets + 1))
-        width = self._n_buckets + 1  # a block's first cell in _rebuild's bincount, per block
-        self._cells = (np.arange(n_blocks) * width).astype(np.int32 if n_blocks * width < 2**31 else np.int64)[:, None]
+        # a block's first cell in _rebuild's bincount, per block it rebuilds (repeats included)
+        width, most = self._n_buckets + 1, n_blocks + SCATTERED
+        self._cells = (np.arange(most) * width).astype(np.int32 if most * width < 2**31 else np.int64)[:, None]
         self._window_level = ladder.R if ladder is not None else 0  # the bucket index the window mass is at
         # PER weights' normaliser needs the window's minimum priority: per bucket and block, exact
         self._block_min = np.full((self._n_buckets + 1, n_blocks), np.inf) if per_weights else None
@@ -502,12 +504,14 @@ class LadderIndex:
         self._count += np.bincount(bucket, minlength=len(self._count))
         self.bucket[rows], self.priority[rows] = bucket, priority
         self._used = max(self._used, int(blocks.max()) + 1)
-        self._rebuild(_distinct(blocks))
+        # a block named twice is summed twice, to the same values: cheaper than removing the repeats
+        # from an update's few scattered rows, dearer for a write of many rows in a few blocks
+        self._rebuild(blocks if len(rows) <= SCATTERED else _distinct(blocks))
         if self._block_min is not None:
             self._refresh_min(np.concatenate([old_bucket, bucket]), np.concatenate([blocks, blocks]))
 
     def _rebuild(self, blocks):
-        """Recompute the sums of blocks (k,), distinct and ascending, from their FAN stored rows, and
+        """Recompute the sums of blocks (k,) (a block may repeat) from their FAN stored rows, and
         the window mass of their ancestors from their children. Every sum is then a function of the
         rows stored now: a priority that dwarfed its block-mates leaves no residue once it is gone
         (sums kept by adding deltas lose the smaller rows' share for good). set_one does the same
@@ -620,7 +624,10 @@ class LadderIndex:
         # Rounding can land a draw on a row of weight 0 (outside the window); redrawing those keeps
         # the distribution exact. A few rounds always suffice in practice; should they not, the
         # reference functions draw the rest over the window, exactly.
-        idx, todo = np.empty(batch_size, np.int64), np.arange(batch_size)
+        idx, hit = self._descend(batch_size, level, below, rng)
+        if hit.all():
+            return idx
+        todo = np.flatnonzero(~hit)
         for _ in range(REDRAWS):
             drawn, hit = self._descend(len(todo), level, below, rng)
             idx[todo[hit]] = drawn[hit]
@@ -859,31 +866,36 @@ class ReplayBuffer:
         """
         idx = _check_idx(idx, self.size)
         td = None if td_error is None else _check_td(td_error, idx)
-        drift = None
-        if psi_new is not None and self.windowed:  # only pc and pcper read drift
-            new = _fresh_snapshot(psi_new, self.act_dims, len(idx), self.kind, self.single)
-            with np.errstate(invalid="ignore", over="ignore"):  # bad input is reported just below
-                drift = self._drift(idx, new).astype(np.float32)
-            # NaN or inf anywhere in psi_new makes its rows' drift NaN or inf: one check on (B,), not
-            # on every input; finite inputs so extreme that the KL overflows are caught here as well
-            if not np.isfinite(drift).all():
-                raise ValueError("psi_new contains NaN or inf (or values so extreme that the KL "
-                                 "overflows): no drift was written")
-        new_priority, new_bucket = td_error is not None and self.prioritized, psi_new is not None and self.windowed
-        rows, where = _last_draws(idx, self._slot) if new_priority or new_bucket else (None, None)
+        drift = self._fresh_drift(idx, psi_new) if psi_new is not None and self.windowed else None
+        new_priority = td is not None and self.prioritized
+        if not new_priority and drift is None:  # nothing the sampler reads has changed
+            return drift
+        # idx may repeat (a row drawn twice); rows are its distinct rows, where the last draw of each
+        rows, where = _last_draws(idx, self._slot)
+        priority = self.priority[rows]
         if new_priority:  # a row drawn twice keeps its last TD error
             priority = td_priority(td[where], self.alpha, self.eps)
             self.max_priority = max(self.max_priority, _largest_priority(priority, td, self.alpha))
-        if drift is not None:  # pc, pcper
-            # a row drawn twice gets the same drift (same snapshot, same policy); the cache holds at
-            # most the ladder's top radius, so that the top rung's window holds every row
-            np.minimum(drift, self.ladder.top, out=drift)
+        if drift is not None:  # a row drawn twice gets the same drift (same snapshot, same policy)
             self.drift[idx] = drift
             self.drift_at[idx] = self.n_updates
             self.measured.measure(rows)
-        if new_priority or new_bucket:  # otherwise nothing the sampler reads has changed
-            self.index.set(rows, priority if new_priority else self.priority[rows])
+        self.index.set(rows, priority)  # their priority and drift bucket, in one write
         return drift
+
+    def _fresh_drift(self, idx, psi_new):
+        """The drift (B,) float32 of rows idx against psi_new, capped at the ladder's top radius (where
+        the window holds every row, so that the top rung's window holds every row); refused with
+        NaN or inf anywhere, before anything is written."""
+        new = _fresh_snapshot(psi_new, self.act_dims, len(idx), self.kind, self.single)
+        with np.errstate(invalid="ignore", over="ignore"):  # bad input is reported just below
+            drift = self._drift(idx, new).astype(np.float32)
+        # NaN or inf anywhere in psi_new makes its rows' drift NaN or inf: one check on (B,), not on
+        # every input; finite inputs so extreme that the KL overflows are caught here as well
+        if not np.isfinite(drift).all():
+            raise ValueError("psi_new contains NaN or inf (or values so extreme that the KL "
+                             "overflows): no drift was written")
+        return np.minimum(drift, self.ladder.top, out=drift)
 
     def update_priorities(self, idx, td_error):
         """update(idx, td_error=td_error): idx (B,) rows sampled, td_error (B,) >= 0 their |delta|."""
@@ -967,31 +979,48 @@ class ReplayBuffer:
         consistency controller), then the clamp safeguard. Returns zeta_t."""
         if not self.size or not self.windowed:  # only pc and pcper have a radius to move
             return self.zeta
-        n = self.size
         # placeholders (new rows' drift 0, never measured) would pull the median towards widening
-        median = median_drift(self.drift[:n], self.median_rows, self.rng,
-                              self.measured.flags[:n] if self.measured.unmeasured else None)
+        median = median_drift(self.drift[:self.size], self.median_rows, self.rng, self._measured_flags())
         self._last["median_drift"] = median
-        if self.controller == "quantile":  # the lowest rung whose window holds window_frac of the rows
-            self.rung = self.index.quantile_rung(self.window_frac, self.size)
-        else:  # zeta moves by one factor of kappa: ladder_steps rungs
-            zeta = self.zeta
-            moved = (adapt_radius(zeta, median, self.zeta_target, self.kappa) if self.controller == "paper"
-                     else consistency_radius(zeta, window_median(
-                         self.drift[:n], self.measured.flags[:n] if self.measured.unmeasured else None,
-                         zeta, self.median_rows, self.rng), self.zeta_target, self.kappa))
-            self.rung += self.ladder_steps * ((moved > zeta) - (moved < zeta))
-        if self.clamp_zeta:
-            low, high = self.index.held(self.size, self.measured)
-            # below the rung whose window holds min_window rows, moving zeta would not change the
-            # window the sampler uses (min_window widens it back), so the clamp stops there too
-            m = min(self._batch_size if self.min_window is None else self.min_window, self.size)
-            if m:
-                low = min(max(low, self.index.rung_holding(m, -self.ladder.R, self.size)), high)
-            clamped = min(max(self.rung, low), high)
-            self._last["clamped"] = clamped != self.rung
-            self.rung = clamped
+        moved = self._CONTROLLER_RUNG[self.controller](self, median)
+        self.rung = self._clamped(moved) if self.clamp_zeta else moved
+        self._last["clamped"] = self.rung != moved
         return self.zeta
+
+    # Each controller's next rung, from the median cached drift.
+
+    def _paper_rung(self, median):
+        """Algorithm 1: zeta moves by one factor of kappa when the median drift leaves [0.5, 1.5] zeta_target."""
+        return self._rung_towards(adapt_radius(self.zeta, median, self.zeta_target, self.kappa))
+
+    def _consistency_rung(self, median):
+        """The same move, driven by the median drift of the rows inside the window."""
+        inside = window_median(self.drift[:self.size], self._measured_flags(), self.zeta, self.median_rows, self.rng)
+        return self._rung_towards(consistency_radius(self.zeta, inside, self.zeta_target, self.kappa))
+
+    def _quantile_rung(self, median):
+        """The lowest rung whose window holds window_frac of the rows."""
+        return self.index.quantile_rung(self.window_frac, self.size)
+
+    _CONTROLLER_RUNG = {"paper": _paper_rung, "consistency": _consistency_rung, "quantile": _quantile_rung}
+
+    def _rung_towards(self, moved):
+        """The rung one factor of kappa (ladder_steps rungs) from now, in the direction zeta moved."""
+        return self.rung + self.ladder_steps * ((moved > self.zeta) - (moved < self.zeta))
+
+    def _measured_flags(self):
+        """Which stored rows have a measured drift, or None when all have."""
+        return self.measured.flags[:self.size] if self.measured.unmeasured else None
+
+    def _clamped(self, rung):
+        """The clamp safeguard: rung kept between the rungs of the drift buckets that hold rows, and not
+        below the rung whose window holds min_window rows (below it, moving zeta would not change the
+        window the sampler uses: min_window widens it back)."""
+        low, high = self.index.held(self.size, self.measured)
+        m = min(self._batch_size if self.min_window is None else self.min_window, self.size)
+        if m:
+            low = min(max(low, self.index.rung_holding(m, -self.ladder.R, self.size)), high)
+        return min(max(rung, low), high)
 
     # --- sampling -------------------------------------------------------------------------------
 
@@ -1156,7 +1185,10 @@ def _array(name, x):
     """x as a NumPy array; a tensor that still carries a graph is refused by name, not by torch."""
     if getattr(x, "requires_grad", False):
         raise ValueError(f"{name} is a tensor that requires grad: pass it .detach() (the buffer stores values)")
-    return np.asarray(x)
+    try:
+        return np.asarray(x)
+    except ValueError as e:  # a ragged list: NumPy's words, with the argument named
+        raise ValueError(f"{name} is not a rectangular array ({e})") from None
 
 
 def _rows(name, x, width, n):
@@ -1339,7 +1371,9 @@ def _pack_one(field, sizes, bound, kind, single, t):
         if [x.size if isinstance(x, np.ndarray) else math.prod(np.shape(x)) for x in pieces] != sizes:
             return None
         row = np.concatenate(pieces, axis=None, dtype=np.float32)
-    except Exception:  # ragged lists, strings, tensors with a graph, missing keys: _pack says which
+    # missing keys (KeyError), a psi that is no dict (IndexError, TypeError), ragged lists or strings
+    # (ValueError, TypeError), tensors with a graph (RuntimeError): _pack says which
+    except (KeyError, IndexError, TypeError, ValueError, RuntimeError):
         return None
     if not (np.abs(row) <= bound).all():  # NaN compares false
         return None

@@ -1154,6 +1154,22 @@ def test_a_tensor_that_requires_grad_is_named_by_the_buffer():
                    r"psi_new\[.\]\['mean'\]\[0\] is a tensor that requires grad")
 
 
+def test_a_bad_single_transition_is_named_whatever_makes_it_bad():
+    # each kind of bad input the quick one-row pack gives up on reaches the checked path and its message
+    torch = pytest.importorskip("torch")
+    single = ReplayBuffer(3, 1, None, 50, strategy="pcper", seed=0)
+    ok = dict(obs=np.zeros(3, np.float32), act=np.zeros(1, np.float32), rew=0.0, next_obs=np.zeros(3, np.float32),
+              terminated=False, psi=dict(mean=np.zeros(1), log_std=np.zeros(1), u=np.zeros(1)))
+    single.add(**ok)
+    for field, bad, words in [("obs", "abc", r"obs must have shape \(3,\)"),
+                              ("obs", [1.0, [2.0, 3.0], 4.0], r"obs is not a rectangular array"),
+                              ("psi", [1, 2], r"psi must be a dict"), ("psi", np.zeros(3), r"psi must be a dict"),
+                              ("psi", dict(mean=np.zeros(1)), r"missing \['log_std', 'u'\]"),
+                              ("next_obs", torch.ones(3, requires_grad=True), r"next_obs is a tensor that requires grad")]:
+        one_line_error(lambda: single.add(**dict(ok, **{field: bad})), words)
+    assert len(single) == 1  # nothing half-added
+
+
 @pytest.mark.parametrize("kind, obs_dims, act_dims, state_dim", [("gaussian", (4, 2), (2, 1), 5),
                                                                 ("deterministic", (3,), (1,), None),
                                                                 ("gaussian", (3, 3, 3), (3, 1, 3), 7)])
