@@ -553,7 +553,8 @@ def plot_curves(runs, env, strategies, path, title, random=None):
         fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=3, fontsize=8,
                    title=legend_title + ("; thin: " + ", ".join(baselines) + " in every panel" if baselines else ""),
                    title_fontsize=8)
-        fig.suptitle(title + (f"\n{note}".replace("\n", "; ").replace(":;", ":") if paper else ""), fontsize=10)
+        line = f"paper, {PAPER_BUDGET[env] // 1000}k steps: " + "; ".join(f"{shown(s)} {v:g}" for s, v in paper)
+        fig.suptitle(title + (f"; {line}" if paper else ""), fontsize=10)
         fig.tight_layout(rect=(0, 0.04 + 0.022 * (len(handles) // 3 + 1), 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)

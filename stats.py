@@ -19,7 +19,7 @@ import numpy as np
 from scipy import special, stats
 
 LEVEL = 0.95
-RESAMPLES = 40_000  # a printed interval's ends move by about 0.05 (in %) from one bootstrap seed to another
+RESAMPLES = 40_000  # the headline interval's ends (in %) move by about 0.05 from one bootstrap seed to another
 EXACT_BOOTSTRAP_SEEDS = 10  # 92 378 multisets of 10 seeds: enumerated in well under a second
 MIN_SEEDS = 5  # fewer seeds a side: means only, no interval or test
 POWER_DRAWS = 400_000  # welch_power's simulated designs: Monte-Carlo s.e. at most 0.0008
@@ -35,7 +35,8 @@ def iqm(x, axis=-1):
 def iqm_interval(x, rng, level=LEVEL):
     """A percentile bootstrap interval of the IQM, resampling seeds (one stratum: one task). Up to
     EXACT_BOOTSTRAP_SEEDS seeds the bootstrap distribution is enumerated (every multiset of n seeds,
-    with its multinomial probability), so the interval has no Monte-Carlo error; above, RESAMPLES draws."""
+    with its multinomial probability), so the interval has no Monte-Carlo error: each end is the
+    smallest IQM whose cumulative probability reaches its tail's level. Above, RESAMPLES draws."""
     x = np.sort(np.asarray(x, float))
     n = len(x)
     if n < 2:
