@@ -649,6 +649,38 @@ def test_the_chooser_keeps_the_faster_count_and_tries_again_when_it_slows():
     assert single.count(0) == 1 and single.chosen == 1
 
 
+def test_auto_puts_off_its_probes_while_the_cores_are_busy_and_probes_once_they_idle():
+    clock, idle = [0.0], [0.0]  # each update takes one second; idle: the other cores' idle seconds so far
+    chooser = training.ThreadChooser(2, period=1000, trial=4, block=2, probe_every=10, probe=2,
+                                     idle=lambda: idle[0], clock=lambda: clock[0])
+    probes = []
+
+    def updates(ks, idle_cores, two_threads):
+        for k in ks:
+            probes.extend([k] if chooser.count(k) == 2 and k >= 8 else [])
+            chooser.record(k, 1.0 if chooser.count(k) == 1 else two_threads)
+            clock[0] += 1.0
+            idle[0] += idle_cores
+    updates(range(8), 0.0, 5.0)  # the trial on a busy machine: one thread kept
+    assert chooser.chosen == 1
+    updates(range(8, 60), 0.2, 5.0)  # 0.2 cores idle, under 2 - 1.5: every due probe is put off, not doubled
+    assert probes == [] and chooser.wait == 10
+    updates(range(60, 80), 1.0, 0.6)  # the other core idles: the next due probe runs, is faster, a trial follows
+    assert probes[:2] == [68, 69] and chooser.trial_start == 70
+    unknown = training.ThreadChooser(2, trial=4, block=2, probe_every=10, idle=lambda: None)
+    for k in range(8):
+        unknown.record(k, 1.0 if unknown.count(k) == 1 else 5.0)
+    assert not unknown._too_busy() and [k for k in range(8, 30) if unknown.count(k) == 2] == [18, 19]
+
+
+def test_idle_seconds_reads_the_cores_it_is_given():
+    cores = os.sched_getaffinity(0)
+    idle = training.idle_seconds(cores)
+    if idle is None:
+        pytest.skip("no /proc/stat here")
+    assert 0 <= training.idle_seconds(set()) == 0 <= idle <= training.idle_seconds(cores)
+
+
 @pytest.mark.skipif(training.auto_threads() < 2, reason="needs two cores to choose between")
 def test_a_slow_many_thread_update_makes_auto_drop_to_one_thread(tmp_path, monkeypatch):
     import torch

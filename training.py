@@ -127,7 +127,8 @@ class Run:
         self.args, self.dir = args, run_dir
         torch.manual_seed(args.seed)
         # --threads auto: the updates' count is measured and chosen as the run goes (ThreadChooser)
-        self.chooser = ThreadChooser(auto_threads()) if args.threads == "auto" else None
+        cores = os.sched_getaffinity(0)
+        self.chooser = ThreadChooser(auto_threads(), idle=lambda: idle_seconds(cores)) if args.threads == "auto" else None
         torch.set_num_threads(self.chooser.most if self.chooser else args.threads)
         self.updates, self.row_threads = 0, {}  # updates made in this process; updates per count since the last row
         self.env, self.eval_env = task_env(args), task_env(args)
@@ -379,6 +380,17 @@ def auto_threads():
     return min(len(os.sched_getaffinity(0)), THREAD_CAP)
 
 
+def idle_seconds(cores):
+    """Seconds the CPUs `cores` (a set of ids) have spent idle since boot, from /proc/stat's per-CPU
+    idle and iowait ticks; None where /proc/stat cannot be read (not Linux)."""
+    try:
+        with open("/proc/stat") as f:
+            cpus = [line.split() for line in f if line.startswith("cpu") and line[3].isdigit()]
+    except OSError:
+        return None
+    return sum(int(c[4]) + int(c[5]) for c in cpus if int(c[0][3:]) in cores) / os.sysconf("SC_CLK_TCK")
+
+
 @contextlib.contextmanager
 def one_thread():
     """torch on one thread inside the block, as many as before after it."""
@@ -404,14 +416,20 @@ class ThreadChooser:
     slow to `slower` times the trial's median (over the last `block` of them), one thread takes over
     at once. While one thread is kept, `probe` updates run at `most` once `probe_every` have passed, and a trial follows
     if they were faster; each probe that was not doubles the wait for the next, up to `period` (on a
-    machine that stays busy the probes' slow updates thin out)."""
+    machine that stays busy the probes' slow updates thin out). With `idle` (a function giving the
+    seconds this process's cores have spent idle so far, as idle_seconds does) a probe that falls
+    due while fewer than most - 1.5 cores were idle since the last one was scheduled is put off by
+    the same wait instead: on a busy machine no slow probe runs, and once it quietens the next due
+    probe runs, `probe_every` updates later at most."""
 
-    def __init__(self, most, period=5000, trial=10, block=5, slower=2.0, probe_every=100, probe=2):
+    def __init__(self, most, period=5000, trial=10, block=5, slower=2.0, probe_every=100, probe=2,
+                 idle=None, clock=time.monotonic):
         self.most, self.period, self.trial, self.block, self.slower = most, period, trial, block, slower
-        self.probe_every, self.probe = probe_every, probe
+        self.probe_every, self.probe, self.idle, self.clock = probe_every, probe, idle, clock
         self.chosen, self.trial_start, self.expected = most, 0, None
         self.times, self.recent, self.probes = {}, [], []
         self.wait, self.probe_at = probe_every, None  # while one thread is kept: the next probe's first update
+        self._since = None  # (clock, idle seconds) when the next probe was scheduled, for _too_busy
 
     def count(self, k):
         """The thread count for update k (0, 1, ... counted from this chooser's first)."""
@@ -435,16 +453,17 @@ class ThreadChooser:
                 medians = {n: float(np.median(ts)) for n, ts in self.times.items()}
                 self.chosen = min(medians, key=lambda n: (medians[n], n))
                 self.expected, self.times, self.recent, self.probes = medians[self.chosen], {}, [], []
-                self.wait, self.probe_at = self.probe_every, k + 1 + self.probe_every
+                self._schedule_probe(k, self.probe_every)
             return
+        if self.chosen == 1 and k + 1 == self.probe_at and self._too_busy():
+            self._schedule_probe(k, self.wait)  # a probe now would measure the other work, not the threads
         if count != self.chosen:  # a probe
             self.probes.append(seconds)
             if len(self.probes) == self.probe:
                 if float(np.median(self.probes)) < self.expected:
                     self.trial_start = k + 1
                 else:
-                    self.wait = min(2 * self.wait, self.period)
-                    self.probe_at = k + 1 + self.wait
+                    self._schedule_probe(k, min(2 * self.wait, self.period))
                 self.probes = []
             return
         if self.expected is None:  # one thread just taken over from a slowed count: its speed first
@@ -456,9 +475,24 @@ class ThreadChooser:
         if self.chosen > 1 and len(self.recent) == self.block and float(np.median(self.recent)) > self.slower * self.expected:
             # slowed: another process has taken a core; one thread at once, probes to come back
             self.chosen, self.expected, self.recent = 1, None, []
-            self.wait, self.probe_at = self.probe_every, k + 1 + self.probe_every
+            self._schedule_probe(k, self.probe_every)
         elif phase >= self.period:
             self.trial_start = k + 1
+
+    def _schedule_probe(self, k, wait):
+        """The next probe after `wait` more updates than update k; the idle count starts over."""
+        self.wait, self.probe_at = wait, k + 1 + wait
+        idle = self.idle() if self.idle is not None else None
+        self._since = None if idle is None else (self.clock(), idle)
+
+    def _too_busy(self):
+        """Whether fewer than most - 1.5 cores were idle, on average, since the probe was scheduled
+        (False where unknown)."""
+        idle = self.idle() if self._since is not None else None
+        if idle is None:
+            return False
+        start, idle_before = self._since
+        return (idle - idle_before) / max(self.clock() - start, 1e-9) < self.most - 1.5
 
 
 def window_fidelity(cached, fresh, zeta_eff):
