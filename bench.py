@@ -682,10 +682,10 @@ def bench_threads(rows, steps, rounds, hidden):
              "cases taking turns; busy: a second process spins on one core meanwhile. steps/s from the median "
              f"round; auto tries 1 and {runs['auto'].chooser.most} threads (it ended on {chosen}):",
              "",
-             "| machine | threads | steps/s | x --threads 1 |",
-             "|---|---|---:|---:|"]
-    lines += [f"| {load} | {name} | {rate[load, name]:.1f} | {rate[load, name] / rate[load, '--threads 1']:.3f} |"
-              for load, name in seconds]
+             "| machine | threads | steps/s | x --threads 1 | each round's steps/s |",
+             "|---|---|---:|---:|---|"]
+    lines += [f"| {load} | {name} | {rate[load, name]:.1f} | {rate[load, name] / rate[load, '--threads 1']:.3f} | "
+              + ", ".join(f"{steps / t:.1f}" for t in seconds[load, name]) + " |" for load, name in seconds]
     print("\n" + "\n".join(lines), flush=True)
     return lines
 
