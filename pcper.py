@@ -27,11 +27,12 @@ with the controller, and leaves the window and the draws to a sampling index:
 zeta only ever moves by factors of kappa from zeta_0, so it lives on a ladder of radii zeta_0 kappa^k
 (`Ladder`); k is the rung. The ladder index keeps each row in the drift bucket of the lowest rung at
 or above its drift, so the window at rung k is the union of buckets <= k. Rows are grouped in blocks
-of FAN; it keeps, per block and bucket k, the summed priority of the block's rows in buckets <= k,
-and a FAN-ary hierarchy of the summed priority inside the current window. A write sums its blocks
-afresh from their rows; a draw picks a top node by one small cumsum, descends, and picks a row inside
-its block; moving zeta reads each block's sum at the new rung. Rungs off the
-tabulated ladder (reachable only with the safeguards off) use the reference functions, exactly.
+of FAN; it keeps each block's summed priority inside the current window, a FAN-ary hierarchy of
+those sums, and per block and bucket the summed priority of the block's rows in that bucket. A write
+sums its blocks' window mass afresh from their rows; a draw picks a top node by one small cumsum,
+descends, and picks a row inside its block; moving zeta adds up each block's buckets inside the new
+window. Rungs off the tabulated ladder (reachable only with the safeguards off) use the reference
+functions, exactly.
 
 The file reads in the paper's order: the pure functions, the ladder and the two indexes,
 `ReplayBuffer`, and last the checks and packing helpers its public methods call.
@@ -428,11 +429,19 @@ def _choose(weights, u):
     return child, u - before[np.arange(len(u)), child]
 
 
+def _window_mass(priority, bucket, level):
+    """The summed priority of each block's rows inside the window, priority (k, FAN) float32 and
+    bucket (k, FAN) -> (k,) float64: one reduction, row order, for every write and one row alike."""
+    return (priority.astype(np.float64) * (bucket <= level)).sum(axis=-1)
+
+
 class LadderIndex:
     """The same answers as FlatIndex from sums kept per drift bucket and block of FAN rows, so that
-    a draw costs O(log capacity) instead of O(|B|). Every sum is float64 and a function of the rows
-    stored now (a written block is summed afresh from its rows, never by deltas); a draw that
-    rounding sends to a row outside the window is redrawn, so the distribution stays exact."""
+    a draw costs O(log capacity) instead of O(|B|). Every sum is float64 and summed afresh from the
+    rows stored now, never kept by adding deltas: a priority that dwarfed its block-mates leaves no
+    residue once it is gone. A write sums its blocks' window mass; their per-bucket sums, which only
+    a move of the window reads, wait for the next move. A draw that rounding sends to a row outside
+    the window is redrawn, so the distribution stays exact."""
 
     def __init__(self, capacity, ladder, drift, per_weights):
         self.ladder, self.drift = ladder, drift
@@ -451,12 +460,14 @@ class LadderIndex:
         while sizes[-1] > TOP:
             sizes.append(-(-sizes[-1] // FAN))
         self._mass = [np.zeros(sizes[l + 1] * FAN if l + 1 < len(sizes) else sizes[l]) for l in range(len(sizes))]
-        # per block and bucket, the summed priority of the block's rows in that bucket (block-major):
-        # a block is summed from its rows alone, and its window mass is its buckets <= the window's
+        # (blocks, FAN) views of the rows, and the levels a draw descends through below the top: a
+        # node's children are one row of a view
+        self._priority_blocks, self._bucket_blocks = self.priority.reshape(-1, FAN), self.bucket.reshape(-1, FAN)
+        self._descent = [m.reshape(-1, FAN) for m in self._mass[-2::-1]] + [self._priority_blocks]
+        # per block and bucket, the summed priority of the block's rows in that bucket (block-major),
+        # for moving the window; a written block's are stale until a move sums them from its rows
         self._bucket_mass = np.zeros((len(self._mass[0]), self._n_buckets + 1))
-        # a block's first cell in _rebuild's bincount, per block it rebuilds (repeats included)
-        width, most = self._n_buckets + 1, n_blocks + SCATTERED
-        self._cells = (np.arange(most) * width).astype(np.int32 if most * width < 2**31 else np.int64)[:, None]
+        self._stale = np.zeros(len(self._mass[0]), bool)
         self._window_level = ladder.R if ladder is not None else 0  # the bucket index the window mass is at
         # PER weights' normaliser needs the window's minimum priority: per bucket and block, exact
         self._block_min = np.full((self._n_buckets + 1, n_blocks), np.inf) if per_weights else None
@@ -480,7 +491,7 @@ class LadderIndex:
 
     def set_one(self, row, priority):
         """set() for one row (an int), every environment step's add: its bucket by bisect, and its
-        block summed by _rebuild's arithmetic on slices, without fancy indexing."""
+        block summed as _rebuild sums it, on slices, without fancy indexing."""
         bucket = bisect.bisect_left(self._zetas, float(self.drift[row])) if self.ladder is not None else 0
         old_bucket, block = int(self.bucket[row]), row // FAN
         self._count[old_bucket] -= 1
@@ -488,8 +499,8 @@ class LadderIndex:
         self.bucket[row], self.priority[row] = bucket, priority
         self._used = max(self._used, block + 1)
         rows = slice(block * FAN, block * FAN + FAN)
-        mass = np.bincount(self.bucket[rows], self.priority[rows].astype(np.float64), self._bucket_mass.shape[1])
-        self._bucket_mass[block], self._mass[0][block] = mass, mass[:self._window_level + 1].sum()
+        self._mass[0][block] = _window_mass(self.priority[rows], self.bucket[rows], self._window_level)
+        self._stale[block] = True
         node = block
         for below, above in zip(self._mass, self._mass[1:]):
             node //= FAN
@@ -511,21 +522,35 @@ class LadderIndex:
             self._refresh_min(np.concatenate([old_bucket, bucket]), np.concatenate([blocks, blocks]))
 
     def _rebuild(self, blocks):
-        """Recompute the sums of blocks (k,) (a block may repeat) from their FAN stored rows, and
-        the window mass of their ancestors from their children. Every sum is then a function of the
-        rows stored now: a priority that dwarfed its block-mates leaves no residue once it is gone
-        (sums kept by adding deltas lose the smaller rows' share for good). set_one does the same
-        arithmetic for one block."""
-        k, width = len(blocks), self._bucket_mass.shape[1]
-        # a block's rows are one row of the (blocks, FAN) views: take() gathers them without 2-D indexing
-        cells = self.bucket.reshape(-1, FAN).take(blocks, axis=0) + self._cells[:k]
-        weight = self.priority.reshape(-1, FAN).take(blocks, axis=0).astype(np.float64)  # exact
-        # a cell sums at most FAN values, in row order, afresh
-        mass = np.bincount(cells.ravel(), weight.ravel(), k * width).reshape(k, width)
-        self._bucket_mass[blocks], self._mass[0][blocks] = mass, mass[:, :self._window_level + 1].sum(axis=1)
+        """Sum the window mass of blocks (k,) (a block may repeat) afresh from their FAN stored rows,
+        and that of their ancestors from their children; mark the blocks' bucket sums stale. (Sums
+        kept by adding deltas lose a small row's share for good once a huge one has passed.)"""
+        # take() gathers a block's rows, one row of a (blocks, FAN) view, without 2-D indexing
+        self._mass[0][blocks] = _window_mass(self._priority_blocks.take(blocks, axis=0),
+                                             self._bucket_blocks.take(blocks, axis=0), self._window_level)
+        self._stale[blocks] = True
         for below, above in zip(self._mass, self._mass[1:]):
             blocks = _distinct(blocks // FAN)
             above[blocks] = below.reshape(-1, FAN)[blocks].sum(axis=1)
+
+    def _bucket_sums(self):
+        """The per-bucket sums (blocks, buckets + 1), each stale block's summed first from its rows."""
+        stale = np.flatnonzero(self._stale[:self._used])
+        if len(stale):
+            k, width = len(stale), self._bucket_mass.shape[1]
+            # one bincount: a block's cells come after the previous block's, and each cell sums at
+            # most FAN values, in row order
+            cells = self._bucket_blocks[stale] + (np.arange(k) * width)[:, None]
+            weight = self._priority_blocks[stale].astype(np.float64)
+            self._bucket_mass[stale] = np.bincount(cells.ravel(), weight.ravel(), k * width).reshape(k, width)
+            self._stale[stale] = False
+        return self._bucket_mass
+
+    def _sum_parents(self):
+        """Every level above the blocks summed afresh from its children."""
+        for below, above in zip(self._mass, self._mass[1:]):
+            n = len(below) // FAN
+            above[:n] = below.reshape(n, FAN).sum(axis=1)
 
     def _refresh_min(self, buckets, blocks):
         """Recompute the minimum priority of the touched (bucket, block) pairs and buckets."""
@@ -605,10 +630,8 @@ class LadderIndex:
     def _move_window(self, level):
         """Put the window mass at bucket index `level`: each block's sum of its buckets <= level,
         and every parent summed afresh from its children."""
-        self._mass[0][:self._used] = self._bucket_mass[:self._used, :level + 1].sum(axis=1)
-        for below, above in zip(self._mass, self._mass[1:]):
-            n = len(below) // FAN
-            above[:n] = below.reshape(n, FAN).sum(axis=1)
+        self._mass[0][:self._used] = self._bucket_sums()[:self._used, :level + 1].sum(axis=1)
+        self._sum_parents()
         self._window_level = level
 
     def _sample_fast(self, batch_size, level, rng):
@@ -643,41 +666,47 @@ class LadderIndex:
         u = rng.random(batch_size) * below[-1]
         top = self._mass[-1]
         node = np.minimum(np.searchsorted(below, u, side="right"), len(top) - 1)
-        u = np.maximum(u - (below[node] - top[node]), 0.0)  # rounding may leave u a hair below 0
-        levels = [m.reshape(-1, FAN) for m in self._mass[-2::-1]] + [self.priority.reshape(-1, FAN)]
-        for depth, mass in enumerate(levels):  # a node's children are one contiguous run of FAN: one take
+        u -= below[node] - top[node]
+        last = len(self._descent) - 1  # the rows' level
+        for depth, mass in enumerate(self._descent):  # a node's children: one take
             weights = mass.take(node, axis=0)  # the rows' float32: the matmul casts to float64
-            if depth == len(levels) - 1 and self._count[level + 1:self._empty].any():
-                weights *= self.bucket.reshape(-1, FAN).take(node, axis=0) <= level  # rows outside the window
-            child, u = _choose(weights, u)
-            node, u = node * FAN + child, np.maximum(u, 0.0)
+            if depth == last and self._count[level + 1:self._empty].any():
+                weights *= self._bucket_blocks.take(node, axis=0) <= level  # rows outside the window
+            child, u = _choose(weights, np.maximum(u, 0.0))  # rounding may leave u a hair below 0
+            node = node * FAN + child
         return node, weights[np.arange(batch_size), child] > 0
 
     # --- checkpoints ----------------------------------------------------------------------------
 
     def arrays(self, n):
-        """What a checkpoint needs: the stored rows' priorities and buckets (restore sums them again),
-        and the minima; its size follows the rows stored, not the capacity."""
+        """What a checkpoint needs: the stored rows' priorities and buckets, the blocks' window mass
+        (summed by a write or by a move of the window, whose roundings differ in the last bit) and the
+        minima; its size follows the rows stored, not the capacity."""
         used = -(-n // FAN)
         out = dict(priority=self.priority[:n], bucket=self.bucket[:n], count=self._count,
-                   window_level=np.int64(self._window_level))
+                   window_level=np.int64(self._window_level), window_mass=self._mass[0][:used])
         if self._block_min is not None:
             out.update(block_min=self._block_min[:, :used], bucket_min=self._bucket_min)
         return out
 
     def restore(self, f, n):
-        """The rows' priorities and buckets from a checkpoint; every sum is summed again from them, by
-        the arithmetic that kept it, so it comes back to the bit (files that also hold sums: ignored)."""
+        """The rows' priorities, buckets and blocks' window mass from a checkpoint, every other sum
+        summed again from them, so that sampling goes on to the bit. A file without window_mass (an
+        earlier version's) has every block's window mass summed again from its rows."""
         self.priority[:n], self.bucket[:n], self._count[:] = f["priority"], f["bucket"], f["count"]
         if self._block_min is not None:
             block_min = f["block_min"]
             self._block_min[:, :block_min.shape[1]], self._bucket_min[:] = block_min, f["bucket_min"]
         self._window_level, self._used = int(f["window_level"]), -(-n // FAN)
-        if self._used:
+        self._stale[:self._used] = True
+        if "window_mass" in f:
+            self._mass[0][:self._used] = f["window_mass"]
+            self._sum_parents()
+        elif self._used:
             self._rebuild(np.arange(self._used))
 
     def nbytes(self):
-        arrays = [self.priority, self.bucket, self._count, self._bucket_mass, self._cells, *self._mass]
+        arrays = [self.priority, self.bucket, self._count, self._bucket_mass, self._stale, *self._mass]
         return sum(a.nbytes for a in arrays + ([self._block_min] if self._block_min is not None else []))
 
 

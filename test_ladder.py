@@ -80,17 +80,18 @@ def test_one_row_writes_keep_every_level_in_step(windowed):
         midpoint_check(index, rows, priority)
     other = LadderIndex(THREE_LEVELS, ladder, drift, per_weights=False)
     other.set(rows, priority)  # one write of every row: the same sums to the last bit
-    np.testing.assert_array_equal(index._bucket_mass, other._bucket_mass)
+    np.testing.assert_array_equal(index._bucket_sums(), other._bucket_sums())
     for mine, theirs in zip(index._mass, other._mass):
         np.testing.assert_array_equal(mine, theirs)
 
 
 def fresh_sums(index, capacity, drift, ladder, rows_written):
-    """A new index given the same stored rows in one write: the sums the maths implies."""
+    """A new index, its window where index's is, given the same stored rows in one write: the sums
+    the maths implies."""
     other = LadderIndex(capacity, ladder, drift, per_weights=False)
+    other._move_window(index._window_level)
     rows = np.flatnonzero(rows_written)
     other.set(rows, index.priority[rows])
-    other._move_window(index._window_level)
     return other
 
 
@@ -113,7 +114,7 @@ def test_sums_are_exact_after_spikes_and_their_return(seed, steps):
         index._move_window(ladder.R - 2 + level_step)  # the window moves between writes, as zeta does
     index.set(np.arange(capacity), base)  # every spike has gone
     other = fresh_sums(index, capacity, drift, ladder, written)
-    np.testing.assert_array_equal(index._bucket_mass, other._bucket_mass)
+    np.testing.assert_array_equal(index._bucket_sums(), other._bucket_sums())
     for mine, theirs in zip(index._mass, other._mass):
         np.testing.assert_array_equal(mine, theirs)
     level = index._window_level
@@ -121,6 +122,30 @@ def test_sums_are_exact_after_spikes_and_their_return(seed, steps):
     flat.set(np.arange(capacity), base)
     np.testing.assert_allclose(index.probabilities(level - ladder.R, capacity),
                                flat.probabilities(level - ladder.R, capacity), rtol=1e-12, atol=0)
+
+
+def test_a_checkpoint_brings_back_the_window_mass_a_move_summed():
+    # a move sums a block's buckets, a write its rows: with priorities over 24 decades the two round
+    # differently (over a few, float64 holds both exactly), and a restore that summed rows again
+    # would sample differently from the run that never stopped
+    capacity = 200 * FAN
+    rng = np.random.default_rng(8)
+    ladder = Ladder(0.04, 3.0)
+    drift = rng.uniform(0, 0.5, capacity).astype(np.float32)
+    index = LadderIndex(capacity, ladder, drift, per_weights=False)
+    index.set(np.arange(capacity), (10.0 ** rng.uniform(-12, 12, capacity)).astype(np.float32))
+    index._move_window(ladder.R + 1)
+    moved = index._mass[0].copy()
+    resummed = LadderIndex(capacity, ladder, drift, per_weights=False)
+    resummed._move_window(ladder.R + 1)
+    resummed.set(np.arange(capacity), index.priority.copy())
+    assert (resummed._mass[0] != moved).any()  # the two roundings differ here
+    restored = LadderIndex(capacity, ladder, drift, per_weights=False)
+    restored.restore(index.arrays(capacity), capacity)
+    for mine, theirs in zip(index._mass, restored._mass):
+        np.testing.assert_array_equal(mine, theirs)
+    np.testing.assert_array_equal(index.sample(1, capacity, 4096, np.random.default_rng(0)),
+                                  restored.sample(1, capacity, 4096, np.random.default_rng(0)))
 
 
 def test_a_spike_that_falls_back_leaves_its_block_mates_their_share():

@@ -552,7 +552,7 @@ def test_checkpoint_size_follows_rows_stored_not_capacity(tmp_path):
     sizes = [os.path.getsize(tmp_path / f"{c}.npz") for c in (200, 5_000_000)]
     assert sizes[1] < 1.2 * sizes[0] < 100_000  # the capacity's 48 MB of block sums are not written
     loaded = ReplayBuffer.load(tmp_path / "5000000.npz")
-    for a, b in ((huge.index._bucket_mass, loaded.index._bucket_mass), (huge.index._block_min, loaded.index._block_min),
+    for a, b in ((huge.index._bucket_sums(), loaded.index._bucket_sums()), (huge.index._block_min, loaded.index._block_min),
                  *zip(huge.index._mass, loaded.index._mass)):
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(huge.sample(64).idx, loaded.sample(64).idx)
@@ -793,7 +793,8 @@ class BufferMachine(RuleBasedStateMachine):
         rows = np.arange(n)
         mass = np.zeros_like(buf.index._bucket_mass)
         np.add.at(mass, (rows // pcper.FAN, expected_bucket), priority)
-        np.testing.assert_allclose(buf.index._bucket_mass, mass, rtol=1e-9, atol=1e-9)
+        summed = ~buf.index._stale  # a written block's bucket sums wait for the window's next move
+        np.testing.assert_allclose(buf.index._bucket_mass[summed], mass[summed], rtol=1e-9, atol=1e-9)
         inside = expected_bucket <= buf.index._window_level
         window_mass = np.zeros_like(buf.index._mass[0])
         np.add.at(window_mass, rows[inside] // pcper.FAN, priority[inside])
