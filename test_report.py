@@ -437,9 +437,20 @@ def test_every_committed_table_recomputes_from_the_committed_runs(study, monkeyp
                                            "--primary", "per", "--secondary", "uniform", "--curve"]),
     ("results/spread_long/long.md", ["long", "results/spread_long/runs", "--ours", "pcper quantile f=0.2", "--other",
                                      "per", "--budgets", "25000,50000,75000,100000"]),
+    ("results/spread_settings/coordinate.md", ["coordinate", "results/spread_settings/runs", "--control", "uniform"]),
+    ("results/spread_settings_100k/coordinate.md", ["coordinate", "results/spread_settings_100k/runs", "--control",
+                                                    "uniform gamma=0.95"]),
+    ("results/spread_settings_100k/curves.md", [
+        "curves", "results/spread_settings_100k/runs", "--configurations", "uniform gamma=0.95,uniform actor_lr=0.0003",
+        "--budgets", "25000,50000,75000,100000",
+        "--title", "spread: the two best settings to 100k steps (seeds 20, 21), descriptive"]),
+    ("results/spread_peer/side.md", [
+        "curves", "results/spread_peer/runs", "results/spread_long/runs", "--configurations", "uniform,per",
+        "--peer", "BenchMARL MASAC=results/spread_peer/benchmarl", "--budgets", "25000,50000,75000,100000",
+        "--title", "spread: our MASAC (uniform, per) beside BenchMARL's MASAC, descriptive"]),
 ])
-def test_the_committed_noise_confirm_and_long_reports_recompute_by_their_commands(committed, argv, tmp_path,
-                                                                                  monkeypatch, capsys):
+def test_the_committed_reports_recompute_by_their_commands(committed, argv, tmp_path,
+                                                            monkeypatch, capsys):
     monkeypatch.chdir(HERE)  # the commands of results/README.md, run from the repository's root
     out = tmp_path / os.path.basename(committed)
     run.main(["report", *argv, "--out", str(out)])
