@@ -167,7 +167,7 @@ def headline(groups, rng, level=LEVEL):
     draws = []
     for a, bs in groups:
         best = np.max([resampled_means(b, rng) for b in bs.values()], axis=0)
-        draws.append((resampled_means(a, rng) - best) / np.abs(best))
+        draws.append(improvement(resampled_means(a, rng), best))
     low, high = np.quantile(100 * np.mean(draws, axis=0), [(1 - level) / 2, (1 + level) / 2])
     return gain, float(low), float(high)
 

@@ -237,3 +237,11 @@ def test_a_variance_shares_interval_covers_the_true_share():
         low, high = stats.share_interval(0.5 / s2, 30)
         covered.append(low <= 0.5 <= high)
     assert np.mean(covered) == pytest.approx(0.95, abs=0.015)
+
+
+def test_a_headline_over_a_zero_baseline_is_nan_without_a_warning():
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        gain, low, high = stats.headline([(np.ones(5), {"a": np.zeros(5)})], np.random.default_rng(0))
+    assert np.isnan([gain, low, high]).all()
