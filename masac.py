@@ -133,6 +133,7 @@ def batch_tensors(batch, obs_width, device, weights=None, mask=None):
                 next_state=torch.as_tensor(batch.next_state, device=device),
                 joint=torch.as_tensor(np.concatenate(batch.act, axis=1), device=device),
                 rew=torch.as_tensor(batch.rew, device=device).T, done=done, keep=keep,
+                horizon=torch.as_tensor(batch.horizon, device=device),
                 w=keep if weights is None else keep * torch.as_tensor(weights, device=device),
                 rows=keep.sum().clamp(min=1.0), psi=batch.psi)
 
@@ -178,8 +179,9 @@ class MASAC(nn.Module):
     def __init__(self, obs_dims, act_dims, state_dim, hidden=256, lr=1e-3, gamma=0.99, tau=0.005,
                  alpha0=1.0, autotune=True, device="cpu", correction="none", is_clip=None, is_normalize=True,
                  refer_c=4.0, refer_a=5e-7, refer_d=0.1, refer_eta=1e-4, refer_beta0=0.3, actor_lr=None,
-                 critic_layernorm=False, shared_actor=False):
+                 critic_layernorm=False, shared_actor=False, target_entropy=None):
         """actor_lr: the actors' Adam learning rate (default lr, which the critics and alpha use);
+        target_entropy: every agent's entropy target (default: -|A_i| for agent i);
         critic_layernorm: LayerNorm before each hidden ReLU of the critics; shared_actor: one actor
         whose parameters every agent uses (parameter sharing; the agents' observation and action
         sizes must agree).
@@ -210,7 +212,8 @@ class MASAC(nn.Module):
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.full((n,), math.log(alpha0)))
         register_agent_layout(self, act_dims)
-        self.register_buffer("target_entropy", -torch.tensor(act_dims, dtype=torch.float32))
+        self.register_buffer("target_entropy", -torch.tensor(act_dims, dtype=torch.float32) if target_entropy is None
+                             else torch.full((n,), float(target_entropy)))
         self.register_buffer("refer_beta", torch.full((n,), float(refer_beta0)))
         self.register_buffer("n_updates", torch.zeros((), dtype=torch.long))  # gradient steps, for c_max
         self.to(self.device)
@@ -321,14 +324,16 @@ class MASAC(nn.Module):
         return critic_w * near, near, old  # a far row gives agent i's critic no gradient
 
     def _critic_step(self, b, critic_w, out):
-        """y_i = r_i + gamma (1 - done) (min_k Qbar_i^k(s', a') - alpha_i log pi_i(a'_i | o'_i)), a' from
-        the current actors; the twins' squared errors summed (as CleanRL). Returns |TD error| (B,)."""
+        """y_i = r_i + gamma^k (1 - done) (min_k Qbar_i^k(s', a') - alpha_i log pi_i(a'_i | o'_i)), a' from
+        the current actors, k the row's horizon (1 but for n-step rows); the twins' squared errors
+        summed (as CleanRL). Returns |TD error| (B,)."""
         alpha = self.log_alpha.exp().detach()
         with torch.no_grad():
             next_a, next_logp = self.sample(*self.policy(b["next_obs"]))
             q_next = twin_q(self.critic_target, self.n, b["next_state"], joint_action(next_a, self.joint_index)[None])
             q_next = q_next.min(0).values
-            y = b["rew"] + self.gamma * (1.0 - b["done"]) * (q_next - alpha[:, None] * next_logp)
+            discount = self.gamma ** b["horizon"]
+            y = b["rew"] + discount * (1.0 - b["done"]) * (q_next - alpha[:, None] * next_logp)
         q = twin_q(self.critic, self.n, b["state"], b["joint"][None])
         critic_loss = (((q - y) ** 2).sum(0) * critic_w).sum(-1) / b["rows"]  # (n,)
         self.critic_opt.zero_grad(set_to_none=True)
@@ -363,7 +368,7 @@ class MASAC(nn.Module):
         return logp
 
     def _alpha_step(self, logp, b):
-        """Per-agent entropy tuning towards the target entropy -|A_i|, over every kept row."""
+        """Per-agent entropy tuning towards the target entropy (-|A_i| by default), over every kept row."""
         alpha_loss = (-self.log_alpha.exp()[:, None] * (logp.detach() + self.target_entropy[:, None])
                       * b["keep"]).sum(-1) / b["rows"]
         self.alpha_opt.zero_grad(set_to_none=True)

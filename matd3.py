@@ -28,10 +28,10 @@ def smoothed_target_action(mu_next, noise, noise_clip, act_mask):
     return (mu_next + noise.clamp(-noise_clip, noise_clip)).clamp(-1.0, 1.0) * act_mask
 
 
-def td3_target(rew, done, gamma, q_next):
-    """y_i = r_i + gamma (1 - done) min_k Qbar_i^k(s', a'): rew (n, B), done (B,), q_next (2, n, B)
-    -> (n, B)."""
-    return rew + gamma * (1.0 - done) * q_next.min(0).values
+def td3_target(rew, done, discount, q_next):
+    """y_i = r_i + discount (1 - done) min_k Qbar_i^k(s', a'): rew (n, B), done (B,), discount (B,)
+    (gamma^k for a row of horizon k), q_next (2, n, B) -> (n, B)."""
+    return rew + discount * (1.0 - done) * q_next.min(0).values
 
 
 class MATD3(nn.Module):
@@ -118,7 +118,7 @@ class MATD3(nn.Module):
         next_a = smoothed_target_action(self.policy(b["next_obs"], self.actor_target), noise, self.target_clip,
                                         self.act_mask)
         q_next = twin_q(self.critic_target, self.n, b["next_state"], joint_action(next_a, self.joint_index)[None])
-        return td3_target(b["rew"], b["done"], self.gamma, q_next)
+        return td3_target(b["rew"], b["done"], self.gamma ** b["horizon"], q_next)
 
     def _critic_step(self, b, y):
         """Both twins of every agent regress on y (their squared errors summed, weighted per row).

@@ -86,11 +86,12 @@ class PerAgentMASAC(nn.Module):
         state, next_state = torch.as_tensor(batch.state), torch.as_tensor(batch.next_state)
         joint = torch.as_tensor(np.concatenate(batch.act, axis=1))
         rew, done = torch.as_tensor(batch.rew), torch.as_tensor(batch.terminated)
+        discount = torch.as_tensor(self.gamma ** batch.horizon.astype(np.float64), dtype=torch.float32)
         alpha = self.log_alpha.exp().detach()
         with torch.no_grad():
             nxt = [self.sample(i, o) for i, o in enumerate(next_obs)]
             next_joint = torch.cat([a for a, _ in nxt], dim=-1)
-            ys = [rew[:, i] + self.gamma * (1 - done)
+            ys = [rew[:, i] + discount * (1 - done)
                   * (self.q(self.targets, i, next_state, next_joint).min(0).values - alpha[i] * nxt[i][1])
                   for i in range(self.n)]
         qs = [self.q(self.critics, i, state, joint) for i in range(self.n)]
@@ -125,11 +126,12 @@ class PerAgentMASAC(nn.Module):
 
 
 def random_rows(obs_dims, act_dims, state_dim, rows, seed=0):
-    """A uniform buffer of random rows, to draw MASAC batches from."""
+    """A uniform buffer of random rows of horizons 1 to 5, to draw MASAC batches from."""
     rng = np.random.default_rng(seed)
     buf = ReplayBuffer(obs_dims, act_dims, state_dim, rows, strategy="uniform", seed=seed)
     f = lambda *shape: rng.standard_normal((rows, *shape)).astype(np.float32)
     psi = [dict(mean=f(a), log_std=f(a) * 0.1 - 1, u=f(a)) for a in act_dims]
     buf.add([f(o) for o in obs_dims], [np.tanh(f(a)) for a in act_dims], f(len(obs_dims)),
-            [f(o) for o in obs_dims], f(state_dim), f(state_dim), np.zeros(rows, bool), psi)
+            [f(o) for o in obs_dims], f(state_dim), f(state_dim), np.zeros(rows, bool), psi,
+            horizon=rng.integers(1, 6, rows))  # n-step rows, whose bootstrap is discounted by gamma^horizon
     return buf

@@ -722,7 +722,9 @@ class Batch:
     """A sampled minibatch. Per-agent lists hold (B, dim_i) float32 arrays.
 
     rew: (B, N); state, next_state: (B, state_dim), None without a state; terminated: (B,) (1.0 =
-    terminal; truncation is never stored as terminal); psi: per agent a dict of (B, A_i) arrays, the
+    terminal; truncation is never stored as terminal); horizon: (B,) the environment steps each row
+    spans (1 but for n-step rows, whose bootstrap the learner discounts by gamma ** horizon); psi:
+    per agent a dict of (B, A_i) arrays, the
     snapshot recorded when the row was collected; idx: (B,) row indices for update; weights: (B,)
     loss weights (ones unless PER weights are on). One agent (sizes given as ints): obs, act,
     next_obs are (B, dim) arrays, rew (B,) and psi one dict.
@@ -734,6 +736,7 @@ class Batch:
     state: np.ndarray
     next_state: np.ndarray
     terminated: np.ndarray
+    horizon: np.ndarray
     psi: list
     idx: np.ndarray
     weights: np.ndarray
@@ -845,7 +848,7 @@ class ReplayBuffer:
 
     # --- writing --------------------------------------------------------------------------------
 
-    def add(self, obs, act, rew, next_obs, state=None, next_state=None, terminated=False, psi=None):
+    def add(self, obs, act, rew, next_obs, state=None, next_state=None, terminated=False, psi=None, horizon=1):
         """Store one transition or a batch of n.
 
         N agents (sizes given as lists): obs, next_obs: per-agent lists of (n, obs_dim_i); act:
@@ -854,11 +857,14 @@ class ReplayBuffer:
         the policy that acted ("mean", "log_std", "u" for kind gaussian; "mu" for deterministic).
         One agent (sizes given as ints): obs, next_obs (n, obs_dim); act (n, act_dim); rew (n,);
         psi one dict of (n, act_dim). One transition may drop the leading n everywhere: obs (obs_dim,),
-        rew a scalar, terminated a bool. Everything is checked before anything is written. New rows
-        get drift 0 and the running maximum priority. Returns the (n,) row indices written.
+        rew a scalar, terminated a bool. horizon: (n,) or one whole number >= 1, the environment steps
+        a row spans: an n-step row holds the discounted sum of its k rewards in rew and the state k
+        steps on in next_obs, and its drift is that of its first action (psi). Everything is checked
+        before anything is written. New rows get drift 0 and the running maximum priority. Returns
+        the (n,) row indices written.
         """
         row = _pack_add(self, dict(obs=obs, act=act, rew=rew, next_obs=next_obs, state=state,
-                                   next_state=next_state, terminated=terminated, psi=psi))
+                                   next_state=next_state, terminated=terminated, horizon=horizon, psi=psi))
         n, start = len(row), self.ptr
         if start + n <= self.capacity:
             rows, at = np.arange(start, start + n), slice(start, start + n)  # a slice writes faster
@@ -1189,7 +1195,7 @@ def _layout(obs_dims, act_dims, state_dim, kind):
     per_agent = {"obs": obs_dims, "next_obs": obs_dims, "act": act_dims}
     per_agent.update({key: act_dims for key in POLICY_KINDS[kind][0]})
     widths = dict(obs=sum(obs_dims), next_obs=sum(obs_dims), act=sum(act_dims), rew=n, state=state_dim or 0,
-                  next_state=state_dim or 0, terminated=1)
+                  next_state=state_dim or 0, terminated=1, horizon=1)
     widths.update({key: sum(act_dims) for key in POLICY_KINDS[kind][0]})
     field, start = {}, 0
     for name, width in widths.items():
@@ -1281,6 +1287,10 @@ def _pack(field, obs_dims, act_dims, state_dim, kind, t):
     parts = {name: [_rows(name, t[name], size, n)] for name, size in sizes}
     parts.update({name: [] for name in ("state", "next_state") if not state_dim})
     parts["terminated"] = [term.reshape(n, 1)]
+    horizon = _array("horizon", t["horizon"])
+    if horizon.shape not in ((), (n,)) or horizon.dtype.kind not in "iu" or not (horizon >= 1).all():
+        raise ValueError(f"horizon must be a whole number >= 1 or ({n},) of them; got {horizon!r:.80}")
+    parts["horizon"] = [np.broadcast_to(horizon, (n,)).reshape(n, 1)]
     parts.update({name: _per_agent(name, t[name], dims, n)
                   for name, dims in (("obs", obs_dims), ("next_obs", obs_dims), ("act", act_dims))})
     parts.update(_snapshot("psi", t["psi"], act_dims, n, POLICY_KINDS[kind][0], kind))
@@ -1354,7 +1364,7 @@ def _one_row_sizes(field, obs_dims, act_dims):
     for name, cols in field.items():
         if name in per_agent:
             out += per_agent[name]
-        elif name not in ("rew", "state", "next_state", "terminated"):  # a snapshot field
+        elif name not in ("rew", "state", "next_state", "terminated", "horizon"):  # a snapshot field
             out += act_dims
         elif cols.stop > cols.start:
             out.append(cols.stop - cols.start)
@@ -1392,8 +1402,10 @@ def _one_row_bound(field, width):
 def _pack_one(field, sizes, bound, kind, single, t):
     """One transition packed into a (1, record width) float32 record, or None when it is not plainly
     one well-formed row (then _pack checks it and names the problem)."""
-    term = t["terminated"]
+    term, horizon = t["terminated"], t["horizon"]
     if not isinstance(term, (bool, np.bool_)) and not (isinstance(term, (int, np.integer)) and term in (0, 1)):
+        return None
+    if isinstance(horizon, (bool, np.bool_)) or not (isinstance(horizon, (int, np.integer)) and horizon >= 1):
         return None
     try:
         pieces = _one_row_pieces(field, kind, t, single)
@@ -1428,7 +1440,8 @@ def _batch(rec, field, agent_slices, kind, stateful, single, idx, weights):
                  rew=rec[:, field["rew"].start] if single else rec[:, field["rew"]], next_obs=one(agents("next_obs")),
                  state=rec[:, field["state"]] if stateful else None,
                  next_state=rec[:, field["next_state"]] if stateful else None,
-                 terminated=rec[:, field["terminated"].start], psi=one(psi), idx=idx, weights=weights)
+                 terminated=rec[:, field["terminated"].start], horizon=rec[:, field["horizon"].start], psi=one(psi),
+                 idx=idx, weights=weights)
 
 
 def _last_draws(idx, slot):
@@ -1521,6 +1534,9 @@ def _load(cls, path):
         rng.bit_generator.state = meta["rng"]
         buf = cls(**meta["config"], seed=rng)
         n = meta["scalars"]["size"]
+        if f["record"].shape[1:] != buf.record.shape[1:]:
+            raise ValueError(f"{path} was written by another version of pcper.py: its rows have "
+                             f"{f['record'].shape[1:]} columns, this version's {buf.record.shape[1:]}")
         for name in ("record", "drift", "added_at", "drift_at"):
             getattr(buf, name)[:n] = f[name]
         buf.measured.flags[:n] = f["measured"]

@@ -154,7 +154,8 @@ def label(config):
 
 # the learner's settings at the paper's values; a run that changes one carries it in its name
 PAPER_LEARNER = dict(gamma=0.99, lr=1e-3, actor_lr=None, batch_size=128, hidden=256, tau=0.005, alpha0=1.0,
-                     autotune=True, critic_layernorm=False, shared_actor=False)
+                     autotune=True, critic_layernorm=False, shared_actor=False, train_frequency=1, gradient_steps=1,
+                     target_entropy=None, n_step=1)
 
 
 def learner_label(config):

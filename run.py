@@ -36,7 +36,7 @@ from pcper import CONSISTENCY_TARGET, CONTROLLERS, INDEXES, STRATEGIES
 from references import POLICIES, SCRIPTED, make_policy
 from training import (ALGOS, COORDINATION, READS, THREAD_CAP, CheckpointError, Run, check_progress, episode_returns,
                       first_line, learner, next_action, read_config, single_run_config, task_env, truncate_csv, unread,
-                      write_json)
+                      updates_by, write_json)
 
 # what --resume may be given: how far and how the run goes on, never what it is (config.json holds that)
 RESUME_FLAGS = ("--steps", "--stop-at", "--checkpoint-minutes", "--no-progress", "--restart")
@@ -76,6 +76,14 @@ def positive(kind):
         return value
     check.__name__ = kind.__name__
     return check
+
+
+def finite(text):
+    """A float that is a number: not nan or inf."""
+    value = float(text)
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number; got {text}")
+    return value
 
 
 def threads_arg(text):
@@ -219,10 +227,18 @@ def learner_arguments(a):
       help="steps collected by the initial actors before the first update; at least --batch-size")
     a("--learning-rate", "--lr", dest="lr", type=positive(float), default=1e-3, help="Adam learning rate")
     a("--gamma", type=positive(float), default=0.99, help="discount, in (0, 1]")
+    a("--train-frequency", type=positive(int), default=1,
+      help="environment steps between rounds of updates once learning has started (the paper: every step)")
+    a("--gradient-steps", type=positive(int), default=1, help="updates in each round")
+    a("--n-step", type=positive(int), default=1,
+      help="n-step returns: each row sums n discounted rewards (fewer at an episode's end) and bootstraps "
+           "with gamma^n through a time limit, not through a termination")
     a("--tau", type=positive(float), default=0.005, help="Polyak coefficient of the target critics, in (0, 1]")
     a("--hidden", type=positive(int), default=256, help="units in each of the two hidden layers")
     a("--alpha", dest="alpha0", type=positive(float), default=1.0, help="masac: initial entropy coefficient")
     a("--no-autotune", dest="autotune", action="store_false", help="masac: keep alpha fixed")
+    a("--target-entropy", type=finite, default=None,
+      help="masac: every agent's entropy target, per agent (default: minus its action dimensions)")
     a("--actor-lr", type=positive(float), default=None, help="masac: the actors' Adam learning rate (default: --lr)")
     a("--critic-layernorm", action="store_true", help="masac: LayerNorm before each hidden ReLU of the critics")
     a("--shared-actor", action="store_true",
@@ -316,6 +332,9 @@ def check_args(parser, args):
     if args.steps <= args.learning_starts:
         parser.error(f"--steps {args.steps} is not above --learning-starts {args.learning_starts}: "
                      "the run would never train")
+    if updates_by(args, args.steps) == 0:
+        parser.error(f"--train-frequency {args.train_frequency}: no step after --learning-starts {args.learning_starts} "
+                     f"up to --steps {args.steps} is a multiple of it: the run would never train")
     check_env_options(parser, args.env, args.env_option)
 
 

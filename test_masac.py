@@ -83,7 +83,7 @@ def test_target_and_td_error_on_hand_made_batch(monkeypatch):
             squash = TanhTransform(cache_size=1)
             logp = TransformedDistribution(Normal(means[i], log_stds[i].exp()), [squash]).log_prob(squash(means[i])).sum(1)
             q_next = torch.minimum(mlp(before.critic_target, i, x_next), mlp(before.critic_target, n + i, x_next))[:, 0]
-            y = torch.as_tensor(batch.rew[:, i]) + 0.9 * (1 - torch.as_tensor(batch.terminated)) * (q_next - 1.0 * logp)
+            y = torch.as_tensor(batch.rew[:, i]) + 0.9 ** torch.as_tensor(batch.horizon) * (1 - torch.as_tensor(batch.terminated)) * (q_next - 1.0 * logp)
             done = torch.as_tensor(batch.terminated) == 1
             torch.testing.assert_close(y[done], torch.as_tensor(batch.rew[done.numpy(), i]))  # no bootstrap
             q1, q2 = mlp(before.critic, i, x)[:, 0], mlp(before.critic, n + i, x)[:, 0]
@@ -170,7 +170,7 @@ def test_mask_removes_rows_from_every_loss(monkeypatch):
     for name in ("obs", "act", "next_obs", "psi"):
         setattr(half, name, [x[:8] if not isinstance(x, dict) else {k: v[:8] for k, v in x.items()}
                              for x in getattr(batch, name)])
-    for name in ("rew", "state", "next_state", "terminated", "idx", "weights"):
+    for name in ("rew", "state", "next_state", "terminated", "horizon", "idx", "weights"):
         setattr(half, name, getattr(batch, name)[:8])
     only = clone.update(half)
     np.testing.assert_allclose(full["critic_loss"], only["critic_loss"], rtol=1e-5)

@@ -27,6 +27,7 @@ def tiny_batch(rng, b=5):
     return SimpleNamespace(obs=[f(b, o) for o in OBS], next_obs=[f(b, o) for o in OBS],
                            act=[np.tanh(f(b, a)) for a in ACT], rew=f(b, len(OBS)), state=f(b, STATE),
                            next_state=f(b, STATE), terminated=np.resize(np.array([0, 1, 0, 0, 1], np.float32), b),
+                           horizon=np.resize(np.array([1, 3, 2, 1, 5], np.float32), b),
                            psi=[dict(mu=np.zeros((b, a), np.float32)) for a in ACT])
 
 
@@ -56,7 +57,7 @@ def test_td3_target_by_hand():
     x = np.concatenate([batch.next_state, *actions], axis=1)
     for i in range(len(OBS)):
         q = np.minimum(mlp(learner.critic_target, i, x)[:, 0], mlp(learner.critic_target, len(OBS) + i, x)[:, 0])
-        expected = batch.rew[:, i] + 0.9 * (1 - batch.terminated) * q
+        expected = batch.rew[:, i] + 0.9 ** batch.horizon * (1 - batch.terminated) * q  # n-step rows: 0.9^k
         np.testing.assert_allclose(y[i], expected, rtol=1e-5, atol=1e-5)
     end = batch.terminated == 1
     assert np.allclose(y[:, end], batch.rew[end].T)  # terminal rows: y = r

@@ -1183,13 +1183,14 @@ def test_one_transition_packs_as_the_general_path_does(kind, obs_dims, act_dims,
                    [{q: x[0].astype(np.float64) for q, x in p.items()} for p in v] if key == "psi" else
                    None if key in ("state", "next_state") and state_dim is None else
                    bool(v[0]) if key == "terminated" else v[0]) for key, v in t.items()}
+        t["horizon"] = int(rng.integers(1, 6))
         quick = pack_one(buf, t)
         assert quick is not None and quick.dtype == np.float32
         np.testing.assert_array_equal(quick, pcper._pack(buf._field, buf.obs_dims, buf.act_dims, state_dim, kind, t))
     # out of range, not finite, the wrong size: left to _pack, which names it
     for key, bad in (("act", [np.full(d, 2.0) for d in act_dims]), ("act", [np.full(d, np.nan) for d in act_dims]),
                      ("obs", [np.full(d, np.inf) for d in obs_dims]), ("obs", [np.ones(d + 1) for d in obs_dims]),
-                     ("rew", np.ones(len(obs_dims) + 1))):
+                     ("rew", np.ones(len(obs_dims) + 1)), ("horizon", 0), ("horizon", 1.5), ("horizon", True)):
         assert pack_one(buf, dict(t, **{key: bad})) is None, key
 
 

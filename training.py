@@ -31,7 +31,8 @@ ALGOS = {"masac": "gaussian", "matd3": "deterministic"}
 THREAD_CAP = 4
 # settings added after runs were recorded, with the value every earlier run had
 LATER_SETTINGS = dict(algo="masac", drift="gaussian", explore_std=0.1, target_std=0.2, target_clip=0.5,
-                      policy_delay=2, actor_lr=None, critic_layernorm=False, shared_actor=False)
+                      policy_delay=2, actor_lr=None, critic_layernorm=False, shared_actor=False, train_frequency=1,
+                      gradient_steps=1, target_entropy=None, n_step=1)
 
 
 # --- the task, the learner, and the loop ----------------------------------------------------------
@@ -49,6 +50,40 @@ def task_env(args):
 def episode_seed(seed, episode):
     """Every episode starts from its own seed, so a resumed run can rebuild the env exactly."""
     return (seed * 1_000_003 + episode) % 2**31
+
+
+def n_step_rows(pending, gamma, n, ended):
+    """n-step returns: the rows to store now from `pending`, the current episode's transitions not
+    yet stored, oldest first (each a dict of ReplayBuffer.add's arguments for one step), and the
+    transitions to keep for later.
+
+    A row starts at a transition and spans its horizon k = n steps, or fewer where the episode ends
+    first: rew = sum_j gamma^j r_{t+j} over the k steps (per agent), next_obs, next_state and
+    terminated are those of its last step, and horizon = k, so that the learner bootstraps with
+    gamma^k. A time limit does not stop the bootstrap, a termination does. The row keeps the
+    first step's act and psi: its drift is that of the action it starts with. Until the episode
+    ends (ended), a row is stored once n steps have followed its start; at the end every pending
+    transition starts one. n = 1 stores each transition as it is."""
+    if not ended and len(pending) < n:
+        return [], pending
+    rows = []
+    for start in range(len(pending) if ended else 1):  # at most n rows
+        steps = pending[start:start + n]
+        ret = steps[-1]["rew"]
+        for step in steps[-2::-1]:  # Horner's rule: r_t + gamma (r_{t+1} + gamma (...))
+            ret = step["rew"] + gamma * ret
+        last = steps[-1]
+        rows.append(dict(steps[0], rew=ret, next_obs=last["next_obs"], next_state=last["next_state"],
+                         terminated=last["terminated"], horizon=len(steps)))
+    return rows, [] if ended else pending[1:]
+
+
+def updates_by(args, step):
+    """The updates a run has made by environment step `step`: --gradient-steps at every
+    --train-frequency-th step after --learning-starts."""
+    if step <= args.learning_starts:
+        return 0
+    return (step // args.train_frequency - args.learning_starts // args.train_frequency) * args.gradient_steps
 
 
 # Simple Spread's measures of an evaluation episode (envs.coordination): at the last step, the mean over
@@ -106,18 +141,23 @@ def check_memory(args, e):
 
 
 def learner(args, e):
-    """The run's learner on env e's sizes: MASAC with the replay strategy's loss side, or MATD3."""
+    """The run's learner on env e's sizes: MASAC with the replay strategy's loss side, or MATD3.
+    ValueError, naming the flag, for an entropy target no action of the task can reach."""
     if args.algo == "matd3":
         return MATD3(e.obs_dims, e.act_dims, e.state_dim, hidden=args.hidden, lr=args.lr, gamma=args.gamma,
                      tau=args.tau, explore_std=args.explore_std, target_std=args.target_std,
                      target_clip=args.target_clip, policy_delay=args.policy_delay, device=args.device)
+    # the most entropy an action in [-1, 1]^A has is A log 2 (uniform): a target at or above it drives alpha up forever
+    if args.target_entropy is not None and args.target_entropy >= min(e.act_dims) * math.log(2):
+        raise ValueError(f"--target-entropy {args.target_entropy:g}: must be below {min(e.act_dims) * math.log(2):.3g}, "
+                         f"the entropy of a uniform action of {min(e.act_dims)} dimensions in [-1, 1] (--env {args.env})")
     return MASAC(e.obs_dims, e.act_dims, e.state_dim, hidden=args.hidden, lr=args.lr, gamma=args.gamma,
                  tau=args.tau, alpha0=args.alpha0, autotune=args.autotune, device=args.device,
                  correction=args.replay if args.replay in ("is", "refer") else "none",
                  is_clip=args.is_clip, is_normalize=args.is_normalize, refer_c=args.refer_c,
                  refer_a=args.refer_a, refer_d=args.refer_d, refer_eta=args.refer_eta,
                  refer_beta0=args.refer_beta0, actor_lr=args.actor_lr, critic_layernorm=args.critic_layernorm,
-                 shared_actor=args.shared_actor)
+                 shared_actor=args.shared_actor, target_entropy=args.target_entropy)
 
 
 class Run:
@@ -138,13 +178,13 @@ class Run:
         self.buffer = ReplayBuffer(e.obs_dims, e.act_dims, e.state_dim, args.buffer_size, kind=ALGOS[args.algo],
                                    strategy=args.replay, zeta_target=args.zeta_target, kappa=args.kappa,
                                    alpha=args.per_alpha, eps=args.per_eps, beta0=args.per_beta0,
-                                   beta_steps=max(1, args.steps - args.learning_starts), min_window=args.min_window,
+                                   beta_steps=max(1, updates_by(args, args.steps)), min_window=args.min_window,
                                    clamp_zeta=args.clamp_zeta, refresh_rows=args.refresh_rows,
                                    refresh_every=args.refresh_every,
                                    median_rows=args.median_rows, index=args.index, controller=args.controller,
                                    window_frac=args.window_frac, age_refresh=args.age_refresh,
                                    ladder_steps=args.ladder_steps, seed=args.seed)
-        self.step, self.episode, self.episode_actions = 0, 0, []
+        self.step, self.episode, self.episode_actions, self.pending = 0, 0, [], []
         self.episode_return = np.zeros(e.n_agents)
         self.finished = []  # per-agent returns of episodes finished since the last row
         self.last_eval = (None, None, None, None)  # step, mean, sum, coordination
@@ -159,7 +199,8 @@ class Run:
         files go only after checkpoint.pt is in place, so a crash at any point leaves a loadable pair."""
         buffer_file = f"buffer-{self.step}.npz"
         self.buffer.save(os.path.join(self.dir, buffer_file))
-        state = dict(step=self.step, episode=self.episode, episode_actions=self.episode_actions, buffer_file=buffer_file,
+        state = dict(step=self.step, episode=self.episode, episode_actions=self.episode_actions, pending=self.pending,
+                     buffer_file=buffer_file,
                      episode_return=self.episode_return, finished=self.finished, last_eval=self.last_eval,
                      losses=self.losses, dropped=self.dropped, diagnostics=self.diagnostics, fidelity=self.fidelity,
                      learner=self.learner.checkpoint(), torch_rng=torch.get_rng_state(),
@@ -197,7 +238,7 @@ class Run:
         torch.set_rng_state(state["torch_rng"])
         if state.get("cuda_rng") is not None and self.on_cuda():
             torch.cuda.set_rng_state_all(state["cuda_rng"])
-        keys = ("step", "episode", "episode_actions", "episode_return", "finished", "last_eval", "losses",
+        keys = ("step", "episode", "episode_actions", "pending", "episode_return", "finished", "last_eval", "losses",
                 "dropped", "diagnostics", "fidelity")
         if set(keys) - set(state):
             raise CheckpointError(f"{self.dir}/checkpoint.pt was written by another version of run.py "
@@ -220,7 +261,7 @@ class Run:
         args, buf, learner = self.args, self.buffer, self.learner
         stop = min(args.steps, args.stop_at or args.steps)
         self.start_episode()
-        clock, clock_step = time.perf_counter(), self.step
+        clock, clock_step, clock_updates = time.perf_counter(), self.step, buf.n_updates
         self.saved_at = time.monotonic()
         while self.step < stop and not self.stop_requested:
             # --- act, and store what the policy did with the snapshot psi of the policy that did it;
@@ -229,8 +270,13 @@ class Run:
             # torch's thread pool before each update (4 % of a step on 2 threads)
             actions, psi = learner.act(self.obs)
             next_obs, next_state, rew, terminated, truncated = self.env.step(actions)
-            # next_obs is the real final observation when the episode ends, truncated or not
-            buf.add(self.obs, actions, rew, next_obs, self.state, next_state, terminated, psi)
+            # next_obs is the real final observation when the episode ends, truncated or not; with
+            # --n-step n a row is stored once n steps have followed it (n_step_rows)
+            self.pending.append(dict(obs=self.obs, act=actions, rew=rew, next_obs=next_obs, state=self.state,
+                                     next_state=next_state, terminated=terminated, psi=psi))
+            rows, self.pending = n_step_rows(self.pending, args.gamma, args.n_step, terminated or truncated)
+            for row in rows:
+                buf.add(**row)
             self.episode_actions.append(actions)
             self.episode_return += rew
             self.obs, self.state = next_obs, next_state
@@ -241,9 +287,11 @@ class Run:
                 self.episode, self.episode_actions, self.episode_return = self.episode + 1, [], np.zeros(len(rew))
                 self.start_episode()
 
-            # --- learn: one update per environment step, Algorithm 1's replay around it
-            if self.step > args.learning_starts:
-                self.timed_learn()
+            # --- learn: --gradient-steps updates every --train-frequency steps (the paper: one per
+            # step), Algorithm 1's replay around each
+            if self.step > args.learning_starts and self.step % args.train_frequency == 0:
+                for _ in range(args.gradient_steps):
+                    self.timed_learn()
             # --- evaluate the deterministic policy, log, checkpoint
             # a row follows every evaluation too, so that none is overwritten before it is logged
             evaluated = self.step % args.eval_every == 0 or self.step == args.steps
@@ -252,8 +300,8 @@ class Run:
                     self.last_eval = (self.step, *evaluate(learner, self.eval_env, args.seed, args.eval_episodes))
             if evaluated or self.step % args.log_every == 0:
                 elapsed = time.perf_counter() - clock
-                self.log_row(elapsed, self.step - clock_step)
-                clock, clock_step = time.perf_counter(), self.step
+                self.log_row(elapsed, self.step - clock_step, buf.n_updates - clock_updates)
+                clock, clock_step, clock_updates = time.perf_counter(), self.step, buf.n_updates
                 if progress is not None:
                     progress.set_postfix_str(self.postfix(), refresh=False)
             # wall time decides too, so that a kill -9 loses at most --checkpoint-minutes of work
@@ -307,7 +355,9 @@ class Run:
         if self.args.replay == "is":
             self.diagnostics.append([np.mean(out[k]) for k in ("is_weight_mean", "is_weight_max", "is_ess")])
 
-    def log_row(self, elapsed, steps):
+    def log_row(self, elapsed, steps, updates):
+        """A row of progress.csv and one of timing.csv, for the `steps` environment steps and
+        `updates` updates made in the last `elapsed` seconds."""
         s = self.buffer.stats()
         finished = np.mean(self.finished, axis=0) if self.finished else None
         losses = self.losses
@@ -352,24 +402,27 @@ class Run:
                 writer.writerow(list(row))
             writer.writerow([fmt(v) for v in row.values()])
         timing = os.path.join(self.dir, "timing.csv")
-        new = not os.path.exists(timing)
         # the thread count most of the row's updates ran on (the warm-up's: the count set, no update)
         threads = max(self.row_threads, key=self.row_threads.get) if self.row_threads else torch.get_num_threads()
-        if not new:  # a run begun before the column was logged goes on without it
+        cells = dict(step=self.step, seconds=f"{elapsed:.3f}", steps_per_s=f"{steps / max(elapsed, 1e-9):.2f}",
+                     threads=threads, updates=self.buffer.n_updates,
+                     updates_per_s=f"{updates / max(elapsed, 1e-9):.2f}")
+        new = not os.path.isfile(timing) or not os.path.getsize(timing)
+        columns = list(cells)
+        if not new:  # a run begun before a column was logged goes on without it
             with open(timing) as f:
-                new_header = f.readline().strip().endswith(",threads")
+                columns = [c for c in f.readline().strip().split(",") if c in cells]
         with open(timing, "a", newline="") as f:
             if new:
-                f.write("step,seconds,steps_per_s,threads\n")
-            row = f"{self.step},{elapsed:.3f},{steps / max(elapsed, 1e-9):.2f}"
-            f.write(f"{row},{threads}\n" if new or new_header else f"{row}\n")
+                f.write(",".join(columns) + "\n")
+            f.write(",".join(str(cells[c]) for c in columns) + "\n")
         self.row_threads = {}
         self.finished, self.losses, self.dropped, self.diagnostics, self.fidelity = [], [], [], [], []
 
     def postfix(self):
         s = self.buffer.stats()
         ev = self.last_eval[1]
-        text = f"eval {ev:.2f}" if ev is not None else "eval -"
+        text = (f"eval {ev:.2f}" if ev is not None else "eval -") + f" updates {self.buffer.n_updates}"
         if self.buffer.windowed:
             text += f" zeta {s['zeta']:.3g} window {s['window_frac']:.2f}"
         return text
@@ -525,6 +578,7 @@ READS = {
        for k in ("explore_std", "target_std", "target_clip", "policy_delay")},
     **{k: ("--algo masac", lambda a: a.algo == "masac")
        for k in ("alpha0", "autotune", "actor_lr", "critic_layernorm", "shared_actor")},
+    "target_entropy": ("--algo masac without --no-autotune", lambda a: a.algo == "masac" and a.autotune),
 }
 
 
