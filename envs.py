@@ -9,8 +9,9 @@ are rescaled from [-1, 1] to each task's box. `rew` is (N,) float32. `terminated
 the episode ended by the task's own termination (a fall, an unhealthy hopper), `truncated` when it hit
 the time limit; on truncation `obs` and `state` are the real final ones, never a reset.
 
-On Simple Spread, `coordination(*env.layout())` measures one step as MADDPG's cooperative navigation
-does: how far each landmark is from its nearest agent, agents in contact, landmarks occupied.
+On Simple Spread, `coordination(*env.layout())` measures one step: how far each landmark is from
+its nearest agent, agents in contact, landmarks occupied (an agent touching it); `benchmark_mpe`
+measures it as MPE's own `benchmark_data` does, which MADDPG's benchmarks log.
 """
 
 import numpy as np
@@ -143,6 +144,22 @@ def coordination(agent_pos, landmark_pos, agent_size, landmark_size):
     apart = np.linalg.norm(agent_pos[:, None] - agent_pos[None], axis=-1)  # (N, N)
     contact = np.triu(apart < agent_size[:, None] + agent_size[None], k=1)
     return float(to_landmark.min(axis=1).mean()), int(contact.sum()), int(occupied.sum())
+
+
+# MPE's benchmark counts a landmark as occupied when an agent's centre is this close to it
+MPE_OCCUPIED = 0.1
+
+
+def benchmark_mpe(agent_pos, landmark_pos, agent_size, landmark_size=None):
+    """One step measured as MPE's Simple Spread `benchmark_data` measures it, summed over its agents:
+    agent_pos (N, 2), landmark_pos (L, 2), radii (N,) -> (the sum over landmarks of the distance to the
+    nearest agent; the ordered pairs of distinct agents in contact, so each touching pair counts twice;
+    the landmarks with an agent's centre within MPE_OCCUPIED). landmark_size is not read (MPE's count
+    ignores it); it is there so that the call takes env.layout() as coordination does."""
+    nearest = np.linalg.norm(landmark_pos[:, None] - agent_pos[None], axis=-1).min(axis=1)  # (L,)
+    apart = np.linalg.norm(agent_pos[:, None] - agent_pos[None], axis=-1)
+    contact = (apart < agent_size[:, None] + agent_size[None]) & ~np.eye(len(agent_pos), dtype=bool)
+    return float(nearest.sum()), int(contact.sum()), int((nearest < MPE_OCCUPIED).sum())
 
 
 def make_env(name, seed=None, **options):

@@ -696,7 +696,9 @@ def coordination_text(measures, n_landmarks):
     c = {k: f"{v['mean']:.3f} ± {v['se']:.3f}" for k, v in measures.items()}
     return (f"coordination (mean ± s.e. over episodes): {c['occupied']} of {n_landmarks} landmarks occupied at the "
             f"end; distance from a landmark to its nearest agent {c['landmark_dist']} at the end, "
-            f"{c['landmark_dist_avg']} over the episode; {c['collisions']} agent contacts (pairs x steps)")
+            f"{c['landmark_dist_avg']} over the episode; {c['collisions']} agent contacts (pairs x steps); as MPE's "
+            f"benchmark_data counts them: {c['occupied_mpe']} landmarks with an agent within 0.1, summed distance "
+            f"{c['landmark_dist_mpe']}, {c['collisions_mpe']} collisions (each pair twice, x steps)")
 
 
 def summary(values):

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 import references
 import run
 import training
-from envs import coordination, make_env
+from envs import benchmark_mpe, coordination, make_env
 
 AGENT, LANDMARK = 0.15, 0.05  # Simple Spread's radii
 
@@ -39,6 +39,28 @@ def test_occupied_means_touching_the_landmark():
     assert coordination(just_out, landmarks, radii(1, AGENT), radii(1, LANDMARK))[2] == 0
 
 
+def test_discs_exactly_a_radius_sum_apart_do_not_touch():
+    # the task's own test is strict: dist < size1 + size2
+    apart = AGENT + AGENT
+    agents, landmarks = np.array([[0.0, 0.0], [apart, 0.0]]), np.array([[5.0, 5.0]])
+    assert coordination(agents, landmarks, radii(2, AGENT), radii(1, LANDMARK))[1] == 0
+    assert benchmark_mpe(agents, landmarks, radii(2, AGENT))[1] == 0
+    closer = np.array([[0.0, 0.0], [np.nextafter(apart, 0), 0.0]])
+    assert coordination(closer, landmarks, radii(2, AGENT), radii(1, LANDMARK))[1] == 1
+    assert benchmark_mpe(closer, landmarks, radii(2, AGENT))[1] == 2
+    on_edge = np.array([[AGENT + LANDMARK, 0.0]])
+    assert coordination(on_edge, np.zeros((1, 2)), radii(1, AGENT), radii(1, LANDMARK))[2] == 0
+
+
+def test_mpe_counts_a_landmark_within_a_tenth_and_each_touching_pair_twice():
+    landmarks = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    agents = np.array([[0.09, 0.0], [0.2, 0.0], [1.0, 0.15]])  # the first two touch; the third touches (1, 0)
+    dist, pairs, occupied = benchmark_mpe(agents, landmarks, radii(3, AGENT))
+    assert (pairs, occupied) == (2, 1)  # (1, 0) is 0.15 from the third agent: touching, not MPE's occupied
+    assert dist == pytest.approx(0.09 + 0.15 + np.hypot(0.09, 1.0))
+    assert coordination(agents, landmarks, radii(3, AGENT), radii(3, LANDMARK))[1:] == (1, 2)
+
+
 def test_the_env_reports_its_own_world():
     env = make_env("spread")
     env.reset(seed=3)
@@ -59,14 +81,18 @@ def test_episode_measures_come_from_every_step():
     returns, measured = training.episode_returns(policy, env, seed=0, episodes=2)
     assert returns.shape == (2, 3) and measured.shape == (2, len(training.COORDINATION))
     # replay the first episode by hand and take the same measures
+    # (MPE's three by MPE's own benchmark_data: per agent, its collisions, the summed distance, the occupied)
     obs, _ = env.reset(seed=training.episode_seed(7919, 0))
     steps, done = [], False
+    raw = env.env.unwrapped
     while not done:
         obs, _, _, terminated, truncated = env.step(policy(obs))
-        steps.append(coordination(*env.layout()))
+        data = [raw.scenario.benchmark_data(a, raw.world) for a in raw.world.agents]
+        steps.append((*coordination(*env.layout()), data[0][2], sum(d[1] for d in data), data[0][3]))
         done = terminated or truncated
     steps = np.array(steps)
-    assert measured[0] == pytest.approx([steps[-1, 0], steps[:, 0].mean(), steps[:, 1].sum(), steps[-1, 2]])
+    assert measured[0] == pytest.approx([steps[-1, 0], steps[:, 0].mean(), steps[:, 1].sum(), steps[-1, 2],
+                                         steps[-1, 3], steps[:, 4].sum(), steps[-1, 5]])
     assert training.episode_returns(references.make_policy("random", make_env("hopper"), np.random.default_rng(0)),
                                     make_env("hopper"), 0, 1)[1] is None
 

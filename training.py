@@ -19,7 +19,7 @@ import warnings
 import numpy as np
 import torch
 
-from envs import coordination, make_env
+from envs import benchmark_mpe, coordination, make_env
 from masac import MASAC
 from matd3 import MATD3
 from pcper import STRATEGIES, ReplayBuffer
@@ -86,10 +86,14 @@ def updates_by(args, step):
     return (step // args.train_frequency - args.learning_starts // args.train_frequency) * args.gradient_steps
 
 
-# Simple Spread's measures of an evaluation episode (envs.coordination): at the last step, the mean over
-# landmarks of the distance to the nearest agent, then that distance averaged over the episode's steps,
-# agent pairs in contact summed over the steps, and the landmarks occupied at the last step
-COORDINATION = ("landmark_dist", "landmark_dist_avg", "collisions", "occupied")
+# Simple Spread's measures of an evaluation episode: at the last step, the mean over landmarks of the
+# distance to the nearest agent (envs.coordination), then that distance averaged over the episode's
+# steps, agent pairs in contact summed over the steps, and the landmarks an agent touches at the last
+# step; and the same three as MPE's benchmark_data counts them (envs.benchmark_mpe): the distances
+# summed over landmarks at the last step, each touching pair twice summed over the steps, and the
+# landmarks with an agent's centre within 0.1 at the last step
+COORDINATION = ("landmark_dist", "landmark_dist_avg", "collisions", "occupied", "landmark_dist_mpe", "collisions_mpe",
+                "occupied_mpe")
 
 
 def episode_returns(policy, env, seed, episodes):
@@ -105,11 +109,13 @@ def episode_returns(policy, env, seed, episodes):
             ret += rew
             done = terminated or truncated
             if spread:
-                steps.append(coordination(*env.layout()))
+                layout = env.layout()
+                steps.append((*coordination(*layout), *benchmark_mpe(*layout)))
         totals.append(ret)
         if spread:
-            steps = np.array(steps)  # (T, 3): distance, pairs in contact, occupied
-            measured.append([steps[-1, 0], steps[:, 0].mean(), steps[:, 1].sum(), steps[-1, 2]])
+            steps = np.array(steps)  # (T, 6): distance, pairs in contact, occupied; MPE's three
+            measured.append([steps[-1, 0], steps[:, 0].mean(), steps[:, 1].sum(), steps[-1, 2], steps[-1, 3],
+                             steps[:, 4].sum(), steps[-1, 5]])
     return np.array(totals), np.array(measured) if spread else None
 
 
