@@ -450,16 +450,20 @@ class LadderIndex:
         self._zetas = ladder.zetas.tolist() if ladder is not None else None  # for one row's bucket, by bisect
         self._empty = self._n_buckets
         n_blocks = -(-capacity // FAN)
-        # float32 halves the memory a draw touches; the sums over blocks are kept in float64
-        self.priority = np.zeros(n_blocks * FAN, np.float32)  # padded to whole blocks, zero mass
-        self.bucket = np.full(n_blocks * FAN, self._empty, np.int16)
-        self._count = np.zeros(self._n_buckets + 1, np.int64)
-        self._count[self._empty] = capacity
         # window mass per node: level 0 per block, level l per FAN^l blocks, padded to whole parents
         sizes = [n_blocks]
         while sizes[-1] > TOP:
             sizes.append(-(-sizes[-1] // FAN))
         self._mass = [np.zeros(sizes[l + 1] * FAN if l + 1 < len(sizes) else sizes[l]) for l in range(len(sizes))]
+        # The rows, padded with zero mass to whole blocks and the blocks to whole parents: a node's
+        # mass and the descent's prefix sums over its children round differently, so a draw may step
+        # past a node's last real child onto the padding; it must find a row there (of weight 0,
+        # redrawn), not the end of the array. float32 halves the memory a draw touches; every sum
+        # over rows is float64.
+        self.priority = np.zeros(len(self._mass[0]) * FAN, np.float32)
+        self.bucket = np.full(len(self.priority), self._empty, np.int16)
+        self._count = np.zeros(self._n_buckets + 1, np.int64)
+        self._count[self._empty] = capacity
         # (blocks, FAN) views of the rows, and the levels a draw descends through below the top: a
         # node's children are one row of a view
         self._priority_blocks, self._bucket_blocks = self.priority.reshape(-1, FAN), self.bucket.reshape(-1, FAN)
@@ -662,7 +666,14 @@ class LadderIndex:
 
     def _descend(self, batch_size, level, below, rng):
         """batch_size draws, each from the top level's cumulative mass `below` down to a row: the rows
-        (B,) and whether each landed on a row of positive weight (B,) bool."""
+        (B,) and whether each landed on a row of positive weight (B,) bool.
+
+        What the descent relies on: every level below the top, and the rows, are padded with zero
+        mass to whole parents, so every child index it can form exists. A node's mass (summed when
+        written) and the prefix sums of its children (summed here) round differently, so u may pass
+        a node's last real child and land on a child of weight 0, in the padding or outside the
+        window: the flag reports it and the caller redraws. Subtracting the elders' mass may leave u
+        a hair below 0; it is clamped there."""
         u = rng.random(batch_size) * below[-1]
         top = self._mass[-1]
         node = np.minimum(np.searchsorted(below, u, side="right"), len(top) - 1)
@@ -672,7 +683,7 @@ class LadderIndex:
             weights = mass.take(node, axis=0)  # the rows' float32: the matmul casts to float64
             if depth == last and self._count[level + 1:self._empty].any():
                 weights *= self._bucket_blocks.take(node, axis=0) <= level  # rows outside the window
-            child, u = _choose(weights, np.maximum(u, 0.0))  # rounding may leave u a hair below 0
+            child, u = _choose(weights, np.maximum(u, 0.0))
             node = node * FAN + child
         return node, weights[np.arange(batch_size), child] > 0
 

@@ -238,3 +238,19 @@ def test_an_add_that_straddles_the_end_by_one_row_wraps():
             terminated=np.zeros(6, bool), psi=dict(mean=np.zeros((6, 1)), log_std=np.zeros((6, 1)), u=np.zeros((6, 1))))
     stored = np.concatenate([buf.sample(10).obs[:, 0] for _ in range(40)])
     assert len(buf) == 10 and set(stored.tolist()) == set(range(1, 11))  # row 0 overwritten by 10
+
+
+@pytest.mark.parametrize("capacity", [200_000, (TOP + 10) * FAN + 7, 5_000_000])  # 5e6: the default, three levels
+def test_a_draw_rounded_past_the_last_real_block_is_redrawn_not_an_index_error(capacity):
+    # The last top node holds fewer than FAN real blocks. Its mass sums its children pairwise (2^53 +
+    # (1 + 1)), the descent's prefix sums one by one ((2^53 + 1) + 1 rounds to 2^53), so u = 1 - 2^-53
+    # of the mass lands past every real child, on the padding, which must hold blocks of zero mass
+    index = LadderIndex(capacity, None, np.zeros(capacity, np.float32), False)
+    blocks = -(-capacity // FAN)
+    assert levels(index) >= 2 and blocks % FAN
+    first = (blocks - 1) // FAN * FAN * FAN  # the first row of the last node above the blocks
+    priority = np.zeros(capacity, np.float32)
+    priority[[first, first + FAN, first + 9 * FAN]] = [2.0 ** 53, 1.0, 1.0]
+    index.set(np.arange(capacity), priority)
+    rows = index.sample(0, capacity, 1, FixedUniforms([1 - 2 ** -53] + [0.25] * 40))
+    assert rows.tolist() == [first]  # the redraw at u = 0.25 lands on the 2^53 row
