@@ -912,6 +912,8 @@ class ReplayBuffer:
         """
         idx = _check_idx(idx, self.size)
         td = None if td_error is None else _check_td(td_error, idx)
+        if not len(idx):  # nothing to write
+            return np.zeros(0, np.float32) if psi_new is not None and self.windowed else None
         drift = self._fresh_drift(idx, psi_new) if psi_new is not None and self.windowed else None
         new_priority = td is not None and self.prioritized
         if not new_priority and drift is None:  # nothing the sampler reads has changed

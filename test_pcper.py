@@ -1255,3 +1255,18 @@ def test_one_agents_shape_errors_name_the_fields_as_given():
         buf.add(**dict(good, obs=np.zeros(4)))
     with pytest.raises(ValueError, match=r"^psi\['mean'\] must have shape \(1,\) for one row; got \(2,\)$"):
         buf.add(**dict(good, psi=dict(good["psi"], mean=np.zeros(2))))
+
+
+@pytest.mark.parametrize("strategy", list(pcper.STRATEGIES))
+def test_an_update_of_no_rows_changes_nothing(strategy):
+    buf = ReplayBuffer(3, 1, None, 50, strategy=strategy, seed=0)
+    for k in range(20):
+        buf.add(np.full(3, k, np.float32), np.zeros(1, np.float32), 0.0, np.zeros(3, np.float32),
+                psi=dict(mean=np.zeros(1), log_std=np.zeros(1), u=np.zeros(1)))
+    before = (buf.priority.copy(), buf.drift.copy(), buf.max_priority)
+    out = buf.update(np.array([], np.int64), td_error=np.array([]),
+                     psi_new=dict(mean=np.zeros((0, 1)), log_std=np.zeros((0, 1))))
+    assert out is None if not buf.windowed else out.shape == (0,)
+    np.testing.assert_array_equal(buf.priority, before[0])
+    np.testing.assert_array_equal(buf.drift, before[1])
+    assert buf.max_priority == before[2]
