@@ -471,8 +471,9 @@ def resumed_args(parser, args, argv):
     return resumed, saved
 
 
-def train_run(parser, args, argv):
-    """One run, new or resumed, to its budget or a stop request; returns the Run."""
+def train_run(parser, args, argv, exit_on_stop=True):
+    """One run, new or resumed, to its budget or a stop request; returns the Run. A signal's stop
+    exits with 128 + its number, unless exit_on_stop is False (a grid's own loop, which stops)."""
     args.replay = args.replay[0] if isinstance(args.replay, list) else args.replay
     if args.resume:
         args, saved = resumed_args(parser, args, argv)
@@ -551,7 +552,7 @@ def train_run(parser, args, argv):
         why = f" ({run.stop_requested})" if run.stop_requested else ""
         print(f"stopped at step {run.step}{why}, checkpoint written; continue with: "
               f"python run.py --resume {run_dir}", file=sys.stderr)
-        if run.stop_requested:  # as shells expect of a program a signal stopped: 128 + its number
+        if run.stop_requested and exit_on_stop:  # as shells expect of a program a signal stopped: 128 + its number
             raise SystemExit(128 + signal.Signals[run.stop_requested].value)
     else:
         _, mean, total, measured = run.last_eval
@@ -627,7 +628,7 @@ def run_grid(parser, args, argv):
     else:
         codes = []
         for job in jobs:
-            one = train_run(parser, parser.parse_args(job), job)
+            one = train_run(parser, parser.parse_args(job), job, exit_on_stop=False)
             codes.append(0)
             if one.stop_requested:
                 stopped = True

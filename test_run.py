@@ -458,18 +458,19 @@ def test_grid_names_each_finished_run_and_its_report(tmp_path, capsys):
     assert f"grid: report written to {out}" in err and os.path.isfile(os.path.join(out, "table.md"))
 
 
-def test_sigterm_to_a_grid_stops_every_worker_with_a_checkpoint(tmp_path):
+@pytest.mark.parametrize("workers", [1, 2])
+def test_sigterm_to_a_grid_stops_every_worker_with_a_checkpoint(tmp_path, workers):
     cmd = [sys.executable, os.path.join(HERE, "run.py"), *TINY, "--runs-dir", str(tmp_path), "--steps", "100000",
-           "--replay", "uniform,per,pc", "--workers", "2"]
+           "--replay", "uniform,per,pc", "--workers", str(workers)]
     parent = subprocess.Popen(cmd, cwd=HERE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
-    while time.time() < deadline and len(list(tmp_path.glob("*/progress.csv"))) < 2:
+    while time.time() < deadline and len(list(tmp_path.glob("*/progress.csv"))) < workers:
         time.sleep(0.1)
     parent.send_signal(signal.SIGTERM)
     _, err = parent.communicate(timeout=120)
     assert parent.returncode == 1 and "grid: stopped" in err and "Traceback" not in err, err
     folders = list(tmp_path.glob("spread__*"))
-    assert len(folders) == 2  # the third run never started
+    assert len(folders) == workers  # the third run never started
     assert all(0 < training.checkpoint_step(str(f)) < 100000 for f in folders)
 
 
