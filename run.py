@@ -146,6 +146,7 @@ def replay_list(text):
 
 
 MAX_SEEDS = 1000  # a grid's seeds
+RUNS_DIR = "runs"  # --runs-dir's default: checked only where a run folder is made there, never for --resume
 
 
 def seed_list(text):
@@ -208,7 +209,7 @@ def build_parser():
       help=f"torch CPU threads, or auto: a single run's default, which measures its updates at 1 and at every "
            f"core it may use (at most {THREAD_CAP}) and keeps the faster, measuring again as the machine's load "
            "changes (README); a grid's runs default to 1 each")
-    a("--runs-dir", default="runs", type=report.writable_folder, help="where run folders go")
+    a("--runs-dir", default=None, type=report.writable_folder, help=f"where run folders go (default: {RUNS_DIR})")
     a("--resume", metavar="RUN_DIR", default=None,
       help="continue the run in RUN_DIR from its checkpoint (or start it over there if it has none); "
            f"only {', '.join(RESUME_FLAGS)} may be given with it")
@@ -788,6 +789,11 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if args.resume:
         return train_run(parser, args, argv).dir
+    if args.runs_dir is None:
+        try:
+            args.runs_dir = report.writable_folder(RUNS_DIR)
+        except argparse.ArgumentTypeError as e:
+            parser.error(f"--runs-dir {RUNS_DIR} (the default): {e}")
     check_launch(parser, args, argv)
     if len(args.replay) > 1 or args.seeds is not None:
         return run_grid(parser, args, argv)

@@ -549,6 +549,20 @@ def test_a_flag_the_run_would_ignore_is_refused(tmp_path, capsys, flags, message
     assert not (tmp_path / "runs").exists()
 
 
+def test_only_a_new_run_checks_the_default_runs_folder(tmp_path, capsys, monkeypatch):
+    done = train(tmp_path, "--steps", "60")
+    real = run.report._can_write_under
+
+    def read_only_default(folder):
+        if folder == run.RUNS_DIR:
+            raise run.argparse.ArgumentTypeError(f"{folder} cannot be written (read-only)")
+        real(folder)
+    monkeypatch.setattr(run.report, "_can_write_under", read_only_default)
+    assert run.main(["--resume", done, "--steps", "80", "--no-progress"]) == done  # its folder is elsewhere
+    capsys.readouterr()
+    assert "--runs-dir runs (the default): runs cannot be written" in fails(capsys, [*TINY, "--steps", "60"])
+
+
 def test_runs_dir_naming_a_file_is_one_line(tmp_path, capsys):
     (tmp_path / "file").write_text("")
     assert "--runs-dir" in fails(capsys, [*TINY, "--runs-dir", str(tmp_path / "file"), "--steps", "60"])
