@@ -216,7 +216,10 @@ def shared_episodes_se(sigma, episodes, k, within_sd):
     evaluation and the within-run SD of those k evaluations: (rho, se), rho the implied correlation
     of one episode's return across the k evaluations, 1 - episodes within_sd^2 / sigma^2 clipped to
     [0, 1], and se = sigma sqrt((1 + (k - 1) rho) / (k episodes)): sigma / sqrt(k episodes) when the
-    evaluations are independent, sigma / sqrt(episodes) when they repeat one policy."""
+    evaluations are independent, sigma / sqrt(episodes) when they repeat one policy.
+
+    The k evaluations are taken as one policy's. Where the policy still changes between them, that
+    change adds to within_sd, lowers rho and so se: the se is then a lower bound."""
     rho = float(np.clip(1 - episodes * within_sd ** 2 / sigma ** 2, 0.0, 1.0))
     return rho, float(sigma * np.sqrt((1 + (k - 1) * rho) / (k * episodes)))
 

@@ -197,6 +197,10 @@ def test_a_final_returns_error_when_its_evaluations_share_episodes():
     assert np.std(draws) == pytest.approx(se, rel=0.03)  # the simulated final return's spread
     assert stats.shared_episodes_se(sigma, episodes, k, sigma / np.sqrt(episodes))[1] == pytest.approx(
         sigma / np.sqrt(k * episodes))  # independent evaluations
+    # evaluations that differ more than independent ones would (a moving policy) imply a negative
+    # correlation, clipped to 0: the independent evaluations' error, never below it
+    assert stats.shared_episodes_se(sigma, episodes, k, 3 * sigma / np.sqrt(episodes)) == pytest.approx(
+        (0.0, sigma / np.sqrt(k * episodes)))
 
 
 def test_plateau_step_on_tied_integer_curves_agrees_with_exact_arithmetic():
