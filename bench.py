@@ -649,19 +649,28 @@ def bench_end_to_end(rows, steps, rounds, hidden):
     return lines
 
 
+# the other work on the machine while bench_threads measures: none, one core spinning, or one core
+# spinning and idling by turns every `FLIP` seconds (a load that comes and goes, as a second run's
+# evaluations and updates do)
+FLIP = 5.0
+LOADS = {"quiet": None, "busy": "while True: pass",
+         "flipping": f"import time\nwhile True:\n    t = time.time() + {FLIP}\n    while time.time() < t: pass\n"
+                     f"    time.sleep({FLIP})"}
+
+
 def bench_threads(rows, steps, rounds, hidden):
     """A lone run's steps per second on one torch thread against run.py's default (--threads auto),
-    on a quiet machine and while a second process keeps one core busy; the four cases take turns,
-    round by round. Torch's thread count is per process: the --threads 1 run sets its own, the auto
+    on a quiet machine, while a second process keeps one core busy, and while it keeps it busy by
+    turns (LOADS); the six cases take turns, round by round. Torch's thread count is per process: the --threads 1 run sets its own, the auto
     run's chooser sets its count at every update it changes. The chooser needs about a hundred
     updates to follow a change of load, so rounds much shorter than a thousand steps measure how
     fast it adapts rather than what it chose."""
     runs = {"--threads 1": make_run("pcper", 3, rows, hidden, threads=1),
             "auto": make_run("pcper", 3, rows, hidden, threads=None)}
-    seconds = {(load, name): [] for load in ("quiet", "busy") for name in runs}
+    seconds = {(load, name): [] for load in LOADS for name in runs}
     for _ in range(rounds):
-        for load in ("quiet", "busy"):
-            busy = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if load == "busy" else None
+        for load, work in LOADS.items():
+            busy = subprocess.Popen([sys.executable, "-c", work]) if work else None
             try:
                 for name, r in runs.items():
                     if r.chooser is None:
@@ -678,8 +687,9 @@ def bench_threads(rows, steps, rounds, hidden):
     chosen = runs["auto"].chooser.chosen
     lines = [f"## A lone run's threads: Simple Spread, MASAC + pcper, {rows:.0e} rows, {os.cpu_count()} cores",
              "",
-             f"{rounds} rounds of {steps} learning steps each (act, env step, add, update, refresh), the four "
-             "cases taking turns; busy: a second process spins on one core meanwhile. steps/s from the median "
+             f"{rounds} rounds of {steps} learning steps each (act, env step, add, update, refresh), the six "
+             "cases taking turns; busy: a second process spins on one core meanwhile; flipping: it spins and "
+             f"sleeps by turns, {FLIP:g} s each. steps/s from the median "
              f"round; auto tries 1 and {runs['auto'].chooser.most} threads (it ended on {chosen}):",
              "",
              "| machine | threads | steps/s | x --threads 1 | each round's steps/s |",

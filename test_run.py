@@ -664,6 +664,19 @@ def test_the_chooser_keeps_the_faster_count_and_tries_again_when_it_slows():
     assert single.count(0) == 1 and single.chosen == 1
 
 
+def test_one_slow_update_in_a_probe_does_not_keep_the_slower_count():
+    # one thread kept at 1.0 s an update; the probe's three updates at two threads: 0.5, 9.0 (another
+    # process woke for one update), 0.5: their median is faster, so a trial follows
+    chooser = training.ThreadChooser(2, period=1000, trial=4, block=2, probe_every=10)
+    for k in range(8):  # the trial: one thread faster
+        chooser.record(k, 1.0 if chooser.count(k) == 1 else 3.0)
+    k, probe = 8, iter([0.5, 9.0, 0.5])
+    while chooser.trial_start == 0:
+        chooser.record(k, next(probe) if chooser.count(k) == 2 else 1.0)
+        k += 1
+    assert chooser.trial_start == k and k == 8 + 10 + 3
+
+
 def test_auto_puts_off_its_probes_while_the_cores_are_busy_and_probes_once_they_idle():
     clock, idle = [0.0], [0.0]  # each update takes one second; idle: the other cores' idle seconds so far
     chooser = training.ThreadChooser(2, period=1000, trial=4, block=2, probe_every=10, probe=2,
@@ -685,7 +698,7 @@ def test_auto_puts_off_its_probes_while_the_cores_are_busy_and_probes_once_they_
     unknown = training.ThreadChooser(2, trial=4, block=2, probe_every=10, idle=lambda: None)
     for k in range(8):
         unknown.record(k, 1.0 if unknown.count(k) == 1 else 5.0)
-    assert not unknown._too_busy() and [k for k in range(8, 30) if unknown.count(k) == 2] == [18, 19]
+    assert not unknown._too_busy() and [k for k in range(8, 30) if unknown.count(k) == 2] == [18, 19, 20]
 
 
 def test_idle_seconds_reads_the_cores_it_is_given():

@@ -473,15 +473,16 @@ class ThreadChooser:
     `trial` at `most`, taking turns in blocks of `block`, and keeps the count whose median update was
     faster. A trial runs first and every `period` updates after. Should the kept count's updates
     slow to `slower` times the trial's median (over the last `block` of them), one thread takes over
-    at once. While one thread is kept, `probe` updates run at `most` once `probe_every` have passed, and a trial follows
-    if they were faster; each probe that was not doubles the wait for the next, up to `period` (on a
-    machine that stays busy the probes' slow updates thin out). With `idle` (a function giving the
+    at once. While one thread is kept, `probe` updates run at `most` once `probe_every` have passed,
+    and a trial follows if their median was faster (of three, one slow update does not decide);
+    each probe that was not doubles the wait for the next, up to `period` (on a machine that stays
+    busy the probes' slow updates thin out). With `idle` (a function giving the
     seconds this process's cores have spent idle so far, as idle_seconds does) a probe that falls
     due while fewer than most - 1.5 cores were idle since the last one was scheduled is put off by
     the same wait instead: on a busy machine no slow probe runs, and once it quietens the next due
     probe runs, `probe_every` updates later at most."""
 
-    def __init__(self, most, period=5000, trial=10, block=5, slower=2.0, probe_every=100, probe=2,
+    def __init__(self, most, period=5000, trial=10, block=5, slower=2.0, probe_every=100, probe=3,
                  idle=None, clock=time.monotonic):
         self.most, self.period, self.trial, self.block, self.slower = most, period, trial, block, slower
         self.probe_every, self.probe, self.idle, self.clock = probe_every, probe, idle, clock
