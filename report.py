@@ -115,12 +115,31 @@ def load_runs(runs_dir):
                          seed=config["seed"], steps=config["steps"], damaged=damaged,
                          reached=int(rows[-1]["step"]) if rows and not damaged else 0,
                          learning_starts=config.get("learning_starts", 0), zeta_target=config.get("zeta_target"),
-                         algo=config.get("algo", "masac"), rows=rows))
+                         algo=config.get("algo", "masac"), rows=rows, code=code_label(config)))
     if len({r["algo"] for r in runs}) > 1:  # learners side by side: their configurations stay apart
         for r in runs:
             if r["replay"] is not None:
                 r["replay"] += f" [{r['algo']}]" if r["algo"] != "masac" else ""
     return runs
+
+
+def code_label(config):
+    """The code a run was made from, as config.json records it: a commit, with "+dirty" where the
+    checkout had changes; "unrecorded" for runs from before it was recorded or outside git."""
+    commit = config.get("commit")
+    return "unrecorded" if not commit else commit[:10] + ("+dirty" if config.get("dirty") else "")
+
+
+def code_note(runs):
+    """Lines naming the code the runs were made from, where that is more than one commit (or tree);
+    none where it is one, or where none of the runs recorded it."""
+    by = {}
+    for r in runs:
+        by.setdefault(r.get("code", "unrecorded"), []).append(r)
+    if len(by) < 2:
+        return ""
+    return "\nMade from different code: " + "; ".join(f"{code} ({len(rs)} run{'s' * (len(rs) != 1)})"
+                                                      for code, rs in sorted(by.items())) + ".\n"
 
 
 def damage(rows, header):
@@ -707,7 +726,7 @@ def write_report(runs_dir, out, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
         raise ValueError(f"no runs (config.json + progress.csv) under {runs_dir}")
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, "table.md"), "w") as f:
-        f.write(table_markdown(runs, fraction, random_dir))
+        f.write(table_markdown(runs, fraction, random_dir) + code_note([r for r in runs if not r["damaged"]]))
     table, _, _ = cells(runs, fraction)
     for env, budget in table:
         several = len([1 for e, _ in table if e == env]) > 1
@@ -1217,7 +1236,7 @@ def curves_main(argv):
         if not curves:
             p.error(f"--peer {text}: expected NAME=DIR, DIR holding seed<k>/evaluations.csv")
         arms[name] = curves
-    text = curves_markdown(arms, occupied, budgets, env)
+    text = curves_markdown(arms, occupied, budgets, env) + code_note([r for r in runs if r["replay"] in arms])
     write_text(a.out, text)
     plot_arms(arms, env, a.out[:-3] + ".png", a.title or f"{env}: evaluation return, mean over seeds")
     print(text, end="")
@@ -1287,7 +1306,8 @@ def coordinate_main(argv):
         p.error(f"{a.runs_dir}: not a folder")
     runs = load_runs(a.runs_dir)
     try:
-        text = coordinate_markdown(runs, a.control, a.margin)
+        text = coordinate_markdown(runs, a.control, a.margin) + code_note(
+            [r for r in runs if not r["damaged"] and r["reached"] >= r["steps"]])
     except ValueError as e:
         p.error(str(e))
     write_text(a.out, text)

@@ -34,9 +34,9 @@ import report
 from envs import OPTION_RANGES, TASKS, make_env
 from pcper import CONSISTENCY_TARGET, CONTROLLERS, INDEXES, STRATEGIES
 from references import POLICIES, SCRIPTED, make_policy
-from training import (ALGOS, COORDINATION, READS, THREAD_CAP, CheckpointError, Run, check_progress, episode_returns,
-                      first_line, learner, next_action, read_config, single_run_config, task_env, truncate_csv, unread,
-                      updates_by, write_json)
+from training import (ALGOS, COORDINATION, READS, THREAD_CAP, CheckpointError, Run, check_progress, code_version,
+                      episode_returns, first_line, learner, next_action, read_config, single_run_config, task_env,
+                      truncate_csv, unread, updates_by, write_json)
 
 # what --resume may be given: how far and how the run goes on, never what it is (config.json holds that)
 RESUME_FLAGS = ("--steps", "--stop-at", "--checkpoint-minutes", "--no-progress", "--restart")
@@ -498,7 +498,7 @@ def train_run(parser, args, argv, exit_on_stop=True):
                 k += 1
                 run_dir = f"{base}-{k}"
         run.dir = run_dir
-        write_json(os.path.join(run_dir, "config.json"), single_run_config(args))
+        write_json(os.path.join(run_dir, "config.json"), {**single_run_config(args), **code_version()})
     else:
         try:
             action = "restart" if args.restart else next_action(run_dir, args.steps, resume=True)

@@ -757,3 +757,20 @@ def test_the_cost_figure_is_drawn_from_the_committed_table():
     curves = bench.overhead_curves(open(os.path.join(HERE, "results", "cost.md")).read())
     assert sorted(curves) == [3, 6] and dict(curves[3]["pcper"])[1e6] == pytest.approx(0.086)
     assert [x for x, _ in curves[6]["uniform"]] == [1e4, 1e5, 1e6]  # 5e6 rows at 6 agents were skipped
+
+
+def test_a_report_names_the_commits_of_runs_made_from_different_code(tmp_path):
+    import training
+    first = run.main([*TINY, "--runs-dir", str(tmp_path), "--steps", "60", "--seed", "0"])
+    config = training.read_config(os.path.join(first, "config.json"))
+    assert (config["commit"], config["dirty"]) == tuple(training.code_version().values())
+    out = report.write_report(str(tmp_path), str(tmp_path / "one"))
+    assert "different code" not in open(os.path.join(out, "table.md")).read()  # one commit (or none)
+    second = run.main([*TINY, "--runs-dir", str(tmp_path), "--steps", "60", "--seed", "1"])
+    edited = training.read_config(os.path.join(second, "config.json"))
+    training.write_json(os.path.join(second, "config.json"), dict(edited, commit="0123456789abcdef", dirty=True))
+    text = open(os.path.join(report.write_report(str(tmp_path), str(tmp_path / "two")), "table.md")).read()
+    assert "Made from different code: " in text and "0123456789+dirty (1 run)" in text
+    import grid
+    assert grid.same_experiment(config, edited) is False  # another seed
+    assert grid.same_experiment(config, dict(config, commit="0123456789abcdef", dirty=True))  # the same run

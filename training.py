@@ -12,6 +12,7 @@ import csv
 import json
 import math
 import os
+import subprocess
 import time
 import types
 import warnings
@@ -626,6 +627,21 @@ def single_run_config(args):
     config["env_option"] = [list(o) for o in config["env_option"]]
     config["drift"] = ALGOS[args.algo]  # the buffer's drift kind: KL (gaussian) or L2 (deterministic)
     return config
+
+
+def code_version():
+    """The code a run is made from, for its config.json: the git commit of this file's checkout and
+    whether its tracked files differ from it (dirty); both None outside a git checkout."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        commit = subprocess.run(["git", "-C", here, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=30)
+        changed = subprocess.run(["git", "-C", here, "status", "--porcelain", "--untracked-files=no"],
+                                 capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.TimeoutExpired):  # no git here
+        return dict(commit=None, dirty=None)
+    if commit.returncode or changed.returncode:
+        return dict(commit=None, dirty=None)
+    return dict(commit=commit.stdout.strip(), dirty=bool(changed.stdout.strip()))
 
 
 def check_progress(run_dir, step, log_every, eval_every):
