@@ -1269,7 +1269,7 @@ def coordinate_markdown(runs, control, margin=COORDINATION_MARGIN, reference_dir
              "landmarks occupied at an evaluation episode's last step. A configuration coordinates if its mean "
              f"final return over seeds is at least {margin:g} above the nearest-landmark reference "
              f"({ref:.2f}, so {ref + margin:.2f}) and its mean occupied count is above that reference's "
-             f"({ref_occupied:.2f}).", "",
+             f"({ref_occupied:.2f}). Final return: mean ± SD over seeds.", "",
              "| configuration | seeds | final return | occupied | minus control | coordinates |",
              "|---|---|---:|---:|---:|---|"]
     base = finals(by_name[control]).mean()
