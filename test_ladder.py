@@ -254,3 +254,28 @@ def test_a_draw_rounded_past_the_last_real_block_is_redrawn_not_an_index_error(c
     index.set(np.arange(capacity), priority)
     rows = index.sample(0, capacity, 1, FixedUniforms([1 - 2 ** -53] + [0.25] * 40))
     assert rows.tolist() == [first]  # the redraw at u = 0.25 lands on the 2^53 row
+
+
+def test_rows_one_rung_above_the_window_are_never_drawn_when_none_sit_higher():
+    # every other row just above the window (bucket level + 1) and no row higher: the rows' level must
+    # still mask them, inside blocks whose window mass comes from their in-window neighbours
+    ladder = Ladder(1.0, 2.0)
+    drift = np.tile(np.float32([0.5, 1.5]), 2 * FAN)
+    index = LadderIndex(len(drift), ladder, drift, False)
+    index.set(np.arange(len(drift)), np.ones(len(drift), np.float32))
+    rows = index.sample(0, len(drift), 2000, np.random.default_rng(0))
+    assert (drift[rows] <= 1.0).all()
+
+
+def test_one_row_and_many_rows_put_a_drift_exactly_on_a_rung_in_its_bucket():
+    # a row's bucket is the lowest rung at or above its drift: a drift equal to a rung's radius is in it
+    ladder = Ladder(1.0, 3.0)
+    drift = np.float32(ladder.zetas[ladder.R + np.array([-2, 0, 1, 3])]).astype(np.float32)
+    drift = np.float32([d for d in drift if np.float64(d) in set(ladder.zetas)])  # radii exact in float32
+    assert len(drift) >= 2
+    one, many = (LadderIndex(len(drift), ladder, drift, False) for _ in range(2))
+    for row in range(len(drift)):
+        one.set_one(row, 1.0)
+    many.set(np.arange(len(drift)), np.ones(len(drift), np.float32))
+    np.testing.assert_array_equal(one.bucket[:len(drift)], many.bucket[:len(drift)])
+    np.testing.assert_array_equal(ladder.zetas[many.bucket[:len(drift)]], drift)

@@ -1270,3 +1270,17 @@ def test_an_update_of_no_rows_changes_nothing(strategy):
     np.testing.assert_array_equal(buf.priority, before[0])
     np.testing.assert_array_equal(buf.drift, before[1])
     assert buf.max_priority == before[2]
+
+
+@pytest.mark.parametrize("controller", ["paper", "consistency"])
+def test_a_controller_step_moves_zeta_by_kappa_whatever_the_rungs_per_factor(controller):
+    # Algorithm 1's step is one factor of kappa: ladder_steps rungs of a finer ladder
+    for steps in (1, 4):
+        buf = ReplayBuffer(3, 1, None, 64, strategy="pcper", controller=controller, ladder_steps=steps,
+                           zeta_target=0.04, kappa=3.0, clamp_zeta=False, min_window=0, seed=0)
+        for _ in range(64):
+            buf.add(np.zeros(3, np.float32), np.zeros(1, np.float32), 0.0, np.zeros(3, np.float32),
+                    psi=dict(mean=np.zeros(1), log_std=np.zeros(1), u=np.zeros(1)))
+        buf.refresh_drift(lambda obs: dict(mean=np.full((len(obs), 1), 3.0), log_std=np.zeros((len(obs), 1))),
+                          rows=np.arange(64))  # every row's drift 4.5: far above 1.5 zeta_target
+        assert buf.update_radius() == pytest.approx(0.04 * 3.0)
