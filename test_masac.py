@@ -263,3 +263,5 @@ def test_shared_actor_is_one_parameter_set_for_every_agent():
     assert all(not torch.equal(a, b) for a, b in zip(before, shared.actor.parameters()))
     with pytest.raises(ValueError, match="one observation and action size"):
         MASAC(*PUSHER, hidden=8, shared_actor=True)
+    with pytest.raises(ValueError, match="one observation and action size"):  # observations alike, actions not
+        MASAC([5, 5, 5], [3, 1, 3], 10, hidden=8, shared_actor=True)

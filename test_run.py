@@ -317,6 +317,45 @@ def test_folder_without_checkpoint_starts_over_only_when_told(tmp_path, uninterr
     assert "--restart starts a run over" in fails(capsys, [*TINY, "--runs-dir", str(tmp_path), "--restart"])
 
 
+def test_a_runs_state_is_its_checkpoints_step_between_log_rows(tmp_path):
+    run_dir = train(tmp_path, "--steps", "250", "--stop-at", "137")  # rows at 50 and 100
+    assert training.logged_step(run_dir) == 100
+    assert training.run_state(run_dir) == (250, 137, True)
+
+
+def test_a_progress_csv_that_lost_an_evaluation_row_after_the_last_log_row_is_refused(tmp_path):
+    # log rows every 50 steps, evaluations every 30 (each followed by a row): at step 95 the last row
+    # written is the evaluation's at 90, after the log row at 50
+    run_dir = train(tmp_path, "--steps", "250", "--eval-every", "30", "--stop-at", "95")
+    path = os.path.join(run_dir, "progress.csv")
+    lines = open(path).read().splitlines(keepends=True)
+    assert lines[-1].startswith("90,")
+    training.check_progress(run_dir, 95, 50, 30)
+    open(path, "w").writelines(lines[:-1])
+    with pytest.raises(training.CheckpointError, match="ends at step 60"):
+        training.check_progress(run_dir, 95, 50, 30)
+
+
+def test_a_grid_starts_over_a_folder_without_a_checkpoint_below_its_budget(tmp_path):
+    run_dir = train(tmp_path, "--steps", "250", "--stop-at", "130")
+    for name in os.listdir(run_dir):
+        if name == "checkpoint.pt" or name.startswith("buffer-"):
+            os.remove(os.path.join(run_dir, name))
+    parser = run.build_parser()
+    argv = [*TINY, "--runs-dir", str(tmp_path), "--steps", "250", "--seeds", "0-0", "--replay", "pcper"]
+    (job,) = grid.pending(run.grid_runs(parser, parser.parse_args(argv), argv))
+    assert job[:2] == ["--resume", run_dir] and job[-1] == "--restart"
+
+
+def test_restart_deletes_the_old_checkpoint_before_the_run_starts_over(tmp_path, monkeypatch):
+    run_dir = train(tmp_path, "--steps", "250", "--stop-at", "130")
+    seen = []
+    monkeypatch.setattr(training.Run, "train", lambda self, progress=None: seen.append(
+        sorted(n for n in os.listdir(self.dir) if n == "checkpoint.pt" or n.startswith("buffer-"))))
+    run.main(["--resume", run_dir, "--restart", "--no-progress"])
+    assert seen == [[]]  # a kill now leaves no checkpoint of the old run to be resumed over the new logs
+
+
 def torch_step(run_dir):
     return training.checkpoint_step(str(run_dir))
 
@@ -707,6 +746,29 @@ def test_idle_seconds_reads_the_cores_it_is_given():
     if idle is None:
         pytest.skip("no /proc/stat here")
     assert 0 <= training.idle_seconds(set()) == 0 <= idle <= training.idle_seconds(cores)
+
+
+def test_idle_seconds_count_idle_and_iowait_ticks_of_the_cores_given(tmp_path):
+    # /proc/stat's per-CPU lines: user nice system idle iowait irq softirq steal ...
+    stat = tmp_path / "stat"
+    stat.write_text("cpu  9 9 9 9 9 9 9 9\ncpu0 1 2 3 40 5 6 7 8\ncpu1 1 2 3 400 50 6 7 8\ncpu2 1 2 3 4000 500 6 7 8\n"
+                    "intr 1 2 3\n")
+    tick = os.sysconf("SC_CLK_TCK")
+    assert training.idle_seconds({0, 2}, str(stat)) == pytest.approx((40 + 5 + 4000 + 500) / tick)
+    assert training.idle_seconds({1}, str(stat)) == pytest.approx(450 / tick)
+    assert training.idle_seconds({0}, str(tmp_path / "missing")) is None
+
+
+def test_a_kept_count_that_slows_long_after_its_trial_gives_way_to_one_thread():
+    chooser = training.ThreadChooser(2, period=10_000, trial=4, block=3, probe_every=10)
+    for k in range(8):  # the trial: two threads faster
+        chooser.record(k, 1.0 if chooser.count(k) == 1 else 0.5)
+    assert chooser.chosen == 2
+    for k in range(8, 508):  # long after it, at the trial's speed
+        chooser.record(k, 0.5)
+    for k in range(508, 511):  # then three updates at three times that: one thread takes over
+        chooser.record(k, 1.5)
+    assert chooser.chosen == 1
 
 
 @pytest.mark.skipif(training.auto_threads() < 2, reason="needs two cores to choose between")

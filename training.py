@@ -440,11 +440,12 @@ def auto_threads():
     return min(len(os.sched_getaffinity(0)), THREAD_CAP)
 
 
-def idle_seconds(cores):
+def idle_seconds(cores, stat="/proc/stat"):
     """Seconds the CPUs `cores` (a set of ids) have spent idle since boot, from /proc/stat's per-CPU
-    idle and iowait ticks; None where /proc/stat cannot be read (not Linux)."""
+    idle and iowait ticks (a core waiting on the disk runs no thread); None where the file cannot
+    be read (not Linux)."""
     try:
-        with open("/proc/stat") as f:
+        with open(stat) as f:
             cpus = [line.split() for line in f if line.startswith("cpu") and line[3].isdigit()]
     except OSError:
         return None
