@@ -34,9 +34,9 @@ import report
 from envs import OPTION_RANGES, TASKS, make_env
 from pcper import CONSISTENCY_TARGET, CONTROLLERS, INDEXES, STRATEGIES
 from references import POLICIES, SCRIPTED, make_policy
-from training import (ALGOS, COORDINATION, READS, THREAD_CAP, CheckpointError, Run, check_progress, code_version,
-                      episode_returns, first_line, learner, next_action, read_config, single_run_config, task_env,
-                      truncate_csv, unread, updates_by, write_json)
+from training import (ALGOS, COORDINATION, READS, THREAD_CAP, CheckpointError, Run, RunBusy, check_progress,
+                      code_version, episode_returns, first_line, hold_run, learner, next_action, read_config,
+                      single_run_config, task_env, truncate_csv, unread, updates_by, write_json)
 
 # what --resume may be given: how far and how the run goes on, never what it is (config.json holds that)
 RESUME_FLAGS = ("--steps", "--stop-at", "--checkpoint-minutes", "--no-progress", "--restart")
@@ -498,31 +498,20 @@ def train_run(parser, args, argv, exit_on_stop=True):
                 k += 1
                 run_dir = f"{base}-{k}"
         run.dir = run_dir
+        lock = hold_run(run_dir)  # a folder just made: no other process can hold it yet
         write_json(os.path.join(run_dir, "config.json"), {**single_run_config(args), **code_version()})
     else:
-        try:
-            action = "restart" if args.restart else next_action(run_dir, args.steps, resume=True)
-        except ValueError as e:
+        try:  # before the folder is read or changed: two processes on one run would write it by turns
+            lock = hold_run(run_dir)
+        except RunBusy as e:
             parser.error(f"--resume {e}")
-        if action == "restart" and not args.restart:
-            parser.error(f"--resume {run_dir}: has no checkpoint.pt (the run stopped before its first): give --restart "
-                         "as well to start it over there (its progress.csv and timing.csv are deleted)")
-        if args.restart:  # the same run, from step 0, in its folder
-            print(f"{run_dir}: starting the run over there", file=sys.stderr)
-            for name in os.listdir(run_dir):
-                if name in ("progress.csv", "timing.csv", "checkpoint.pt", "checkpoint.pt.tmp") or name.startswith("buffer-"):
-                    os.remove(os.path.join(run_dir, name))
-        elif not os.path.isfile(os.path.join(run_dir, "checkpoint.pt")):
-            parser.error(f"--resume {run_dir}: the run finished its {saved['steps']} steps and has no checkpoint.pt "
-                         "to continue from (results are kept without them); start a new run instead")
-        else:
-            try:
-                run.load()
-                check_progress(run_dir, run.step, args.log_every, args.eval_every)
-            except CheckpointError as e:
-                parser.error(f"--resume {run_dir}: {e}")
-            truncate_csv(os.path.join(run_dir, "progress.csv"), run.step)
-            truncate_csv(os.path.join(run_dir, "timing.csv"), run.step)
+        except OSError as e:
+            parser.error(f"--resume {run_dir}: the folder cannot be written ({first_line(e)})")
+        try:
+            continue_in_folder(parser, run, args, saved)
+        except SystemExit:  # refused: the folder is free again at once (a test's process goes on)
+            lock.close()
+            raise
     if args.resume and args.steps != saved["steps"]:  # config.json says what the run is now
         write_json(os.path.join(run_dir, "config.json"), {**saved, "steps": args.steps,
                                                            "env_option": [list(o) for o in saved["env_option"]]})
@@ -549,6 +538,7 @@ def train_run(parser, args, argv, exit_on_stop=True):
             signal.signal(s, handler)
         if progress is not None:
             progress.close()
+        lock.close()
     if run.step < args.steps:
         why = f" ({run.stop_requested})" if run.stop_requested else ""
         print(f"stopped at step {run.step}{why}, checkpoint written; continue with: "
@@ -561,6 +551,35 @@ def train_run(parser, args, argv, exit_on_stop=True):
         print(f"done: {run_dir}: step {run.step}, last evaluation return {mean:.3f} per agent "
               f"({total:.3f} summed){occupied}", file=sys.stderr)
     return run
+
+
+def continue_in_folder(parser, run, args, saved):
+    """--resume's work on the run's folder, held by this process: start it over (--restart), or load
+    its checkpoint and drop the log rows written after it. Refusals are one line, exit status 2."""
+    run_dir = run.dir
+    try:
+        action = "restart" if args.restart else next_action(run_dir, args.steps, resume=True)
+    except ValueError as e:
+        parser.error(f"--resume {e}")
+    if action == "restart" and not args.restart:
+        parser.error(f"--resume {run_dir}: has no checkpoint.pt (the run stopped before its first): give --restart "
+                     "as well to start it over there (its progress.csv and timing.csv are deleted)")
+    if args.restart:  # the same run, from step 0, in its folder
+        print(f"{run_dir}: starting the run over there", file=sys.stderr)
+        for name in os.listdir(run_dir):
+            if name in ("progress.csv", "timing.csv", "checkpoint.pt", "checkpoint.pt.tmp") or name.startswith("buffer-"):
+                os.remove(os.path.join(run_dir, name))
+    elif not os.path.isfile(os.path.join(run_dir, "checkpoint.pt")):
+        parser.error(f"--resume {run_dir}: the run finished its {saved['steps']} steps and has no checkpoint.pt "
+                     "to continue from (results are kept without them); start a new run instead")
+    else:
+        try:
+            run.load()
+            check_progress(run_dir, run.step, args.log_every, args.eval_every)
+        except CheckpointError as e:
+            parser.error(f"--resume {run_dir}: {e}")
+        truncate_csv(os.path.join(run_dir, "progress.csv"), run.step)
+        truncate_csv(os.path.join(run_dir, "timing.csv"), run.step)
 
 
 # --- grids: every strategy x seed, locally or on Ray -------------------------------------------

@@ -356,6 +356,37 @@ def test_restart_deletes_the_old_checkpoint_before_the_run_starts_over(tmp_path,
     assert seen == [[]]  # a kill now leaves no checkpoint of the old run to be resumed over the new logs
 
 
+def test_a_run_folder_is_held_by_one_process_and_freed_when_it_dies(tmp_path, capsys):
+    run_dir = train(tmp_path, "--steps", "100000", "--stop-at", "60")
+    child = subprocess.Popen([sys.executable, os.path.join(HERE, "run.py"), "--resume", run_dir, "--no-progress"],
+                             cwd=HERE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and training.logged_step(run_dir) <= 60:  # the child is training
+            time.sleep(0.1)
+        before = open(os.path.join(run_dir, "progress.csv"), "rb").read()
+        capsys.readouterr()
+        assert "is in use by another process" in fails(capsys, ["--resume", run_dir, "--no-progress"])
+        assert open(os.path.join(run_dir, "progress.csv"), "rb").read().startswith(before)  # not truncated
+    finally:
+        child.kill()
+        child.wait()
+    capsys.readouterr()
+    assert run.main(["--resume", run_dir, "--steps", "100000", "--stop-at", "200", "--no-progress"]) == run_dir
+
+
+def test_resume_in_a_folder_that_cannot_be_written_is_one_line(tmp_path, capsys, monkeypatch):
+    run_dir = train(tmp_path, "--steps", "250", "--stop-at", "60")
+
+    def read_only(path, *args, **kwargs):
+        if str(path).endswith("run.lock"):
+            raise PermissionError(13, "Permission denied", path)
+        return open(path, *args, **kwargs)
+    monkeypatch.setattr(training, "open", read_only, raising=False)
+    capsys.readouterr()
+    assert "the folder cannot be written (PermissionError" in fails(capsys, ["--resume", run_dir, "--no-progress"])
+
+
 def torch_step(run_dir):
     return training.checkpoint_step(str(run_dir))
 

@@ -9,6 +9,7 @@ folder from the command line and drives one run; grid.py drives many.
 
 import contextlib
 import csv
+import fcntl
 import json
 import math
 import os
@@ -732,6 +733,25 @@ def next_action(run_dir, steps, resume=False):
                          f"(results are kept without them): it cannot go on to {steps}; start a new run, or give "
                          "another --runs-dir")
     return "resume" if checkpoint else "restart"
+
+
+def hold_run(run_dir):
+    """Hold run_dir for this process alone: an exclusive lock on its run.lock, which the system
+    releases when the process ends, however it ends (a crash leaves no stale lock). Returns the open
+    lock file, to keep while the run goes; RunBusy if another process holds the folder, OSError if
+    the folder cannot be written."""
+    lock = open(os.path.join(run_dir, "run.lock"), "a")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.close()
+        raise RunBusy(f"{run_dir} is in use by another process (a run or --resume of it is going on): wait for it "
+                      "to end, or stop it") from None
+    return lock
+
+
+class RunBusy(Exception):
+    """Another process holds the run folder (hold_run)."""
 
 
 class CheckpointError(Exception):
