@@ -1333,7 +1333,11 @@ def main(argv=None):
     if argv[:1] == ["long"]:
         return long_main(argv[1:])
     p = argparse.ArgumentParser(prog="run.py report", description=" ".join(__doc__.split("\n\n")[0].split()) +
-                                " An --out folder that holds a report already is kept unless --overwrite.")
+                                " An --out folder that holds a report already is kept unless --overwrite.",
+                                epilog="The study commands, each with --help: run.py report noise (an evaluation's "
+                                       "noise against the seed SD), confirm (a pre-registered comparison), long (two "
+                                       "configurations over a long budget), curves (configurations and peers side by "
+                                       "side), coordinate (which configurations coordinate on Simple Spread).")
     p.error = lambda message: p.exit(2, f"{p.prog}: error: {message}\n")  # one line, no usage dump
     p.add_argument("runs_dir", help="a folder of run folders (searched recursively)")
     p.add_argument("--out", default=None, type=writable_folder, help="where to write (default: RUNS_DIR/report)")

@@ -174,8 +174,9 @@ def seed_list(text):
 def build_parser():
     p = Parser(description=__doc__.split("\n")[0], formatter_class=HelpFormatter, allow_abbrev=False,
                epilog="python run.py report RUNS_DIR [--out DIR] writes Table I and the figures from the runs "
-                      "under RUNS_DIR (python run.py report --help); python run.py random --env TASK measures "
-                      "random play, the report's reference.")
+                      "under RUNS_DIR (python run.py report --help, with its study commands); python run.py "
+                      "evaluate RUN_DIR --episodes N replays a run's policy; python run.py random --env TASK "
+                      "measures random play, the report's reference (each with --help).")
     a = p.add_argument
     a("--env", choices=list(TASKS), default="spread", help="the task")
     a("--algo", choices=list(ALGOS), default="masac",
