@@ -14,6 +14,7 @@ the window fraction); the file names get the task (and the budget) as a suffix w
 import argparse
 import csv
 import json
+import math
 import os
 import sys
 import zlib
@@ -877,7 +878,19 @@ def noise_main(argv):
                 raise ValueError("not a file from python run.py evaluate --out")
         except (OSError, ValueError, TypeError, KeyError) as err:
             p.error(f"EVAL.json {path} cannot be read ({type(err).__name__}: {err})")
+        if e["episodes"] < a.block:
+            p.error(f"--block {a.block} is more than the {e['episodes']} episodes of {path}")
         evaluations.append(e)
+    if len({os.path.realpath(path) for path in a.evaluations}) < len(a.evaluations):
+        p.error("EVAL.json: a file is given twice; its episodes would count twice")
+    study = [r for r in load_runs(a.seeds_from) if not r["damaged"]]
+    if not study:
+        p.error(f"--seeds-from {a.seeds_from}: holds no runs (config.json and progress.csv)")
+    tasks = {r["env"] for r in study}
+    other = sorted({e["env"] for e in evaluations} - tasks)
+    if other:
+        p.error(f"EVAL.json: evaluations of {', '.join(other)}, but --seeds-from {a.seeds_from} holds runs of "
+                f"{', '.join(sorted(tasks))}: compare an evaluation with a study of its own task")
     text = noise_markdown(evaluations, a.seeds_from, a.block)
     write_text(a.out, text)
     print(text, end="")
@@ -1005,7 +1018,7 @@ def long_markdown(runs, ours, other, budgets, window, rise):
              f"there is exceeded by more than {rise:g} by no later mean of {window} consecutive evaluations "
              f"(single evaluations may exceed it; none: fewer than {window} evaluations follow it). Return at a budget B: each seed's mean evaluation in [{1 - FINAL_FRACTION:g} B, B], "
              "mean ± std over seeds.", "",
-             "| configuration | plateau step | " + " | ".join(f"return at {b // 1000}k" for b in budgets) + " |",
+             "| configuration | plateau step | " + " | ".join(f"return at {kilo(b)}" for b in budgets) + " |",
              "|---|---:|" + "---:|" * len(budgets)]
     at = {}
     for name, rs in arms.items():
@@ -1016,9 +1029,9 @@ def long_markdown(runs, ours, other, budgets, window, rise):
     diffs = [float(a.mean() - b.mean()) for a, b in zip(at[ours], at[other])]
     n_seeds = min(len(rs) for rs in arms.values())
     order = lambda d: f"{ours} above" if d > 0 else f"{other} above"
-    lines += ["", f"{ours} minus {other}: " + "; ".join(f"{b // 1000}k {d:+.2f} ({order(d)})"
+    lines += ["", f"{ours} minus {other}: " + "; ".join(f"{kilo(b)} {d:+.2f} ({order(d)})"
                                                          for b, d in zip(budgets, diffs)) + ".",
-              f"The order at {budgets[0] // 1000}k " + ("holds at every later budget." if all(
+              f"The order at {kilo(budgets[0])} " + ("holds at every later budget." if all(
                   (d > 0) == (diffs[0] > 0) for d in diffs) else "does not hold at every later budget."),
               f"With {n_seeds} seed{'s' if n_seeds != 1 else ''} a side this describes; it tests nothing."]
     return "\n".join(lines) + "\n"
@@ -1059,7 +1072,7 @@ def plot_long(runs, names, path, window, rise, budgets):
             zoom.axvline(plateau, color=color, linestyle="--", linewidth=1.2, label=f"{shown(name)}: plateau {plateau:,}")
     for b in budgets:
         zoom.axvline(b, color="grey", linestyle=":", linewidth=0.9)
-        zoom.text(b, 0.98, f" {b // 1000}k", transform=zoom.get_xaxis_transform(), ha="left", va="top",
+        zoom.text(b, 0.98, f" {kilo(b)}", transform=zoom.get_xaxis_transform(), ha="left", va="top",
                   fontsize=8, color="grey")
     draw_references(whole, env, random_reference(env))
     if low < high:
@@ -1080,6 +1093,11 @@ def plot_long(runs, names, path, window, rise, budgets):
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def kilo(steps):
+    """A budget as its column names it: 25000 -> 25k, 1500 -> 1.5k."""
+    return f"{steps / 1000:g}k"
 
 
 def budgets_and_out(p, a):
@@ -1111,6 +1129,8 @@ def long_main(argv):
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     a = p.parse_args(argv)
     budgets = budgets_and_out(p, a)
+    if a.ours == a.other:
+        p.error(f"--ours and --other name the same configuration ({a.ours!r}): give two")
     if a.window < 1 or not a.rise >= 0:
         p.error(f"--window must be >= 1 and --rise >= 0; got {a.window} and {a.rise}")
     if not os.path.isdir(a.runs_dir):
@@ -1150,10 +1170,10 @@ def curves_markdown(arms, occupied, budgets, env):
     std over seeds, and its landmarks occupied at the last budget; descriptive."""
     lines = [f"{env}, {AGGREGATION[env]} return over agents. Return at a budget B: each seed's mean evaluation in "
              f"[{1 - FINAL_FRACTION:g} B, B], mean ± std over seeds (a seed without an evaluation there is left out). "
-             f"Landmarks occupied: the same mean of the evaluations' eval_occupied at {budgets[-1] // 1000}k, "
+             f"Landmarks occupied: the same mean of the evaluations' eval_occupied at {kilo(budgets[-1])}, "
              "where logged. Descriptive: a few seeds describe, they test nothing.", "",
-             "| configuration | seeds | " + " | ".join(f"return at {b // 1000}k" for b in budgets)
-             + f" | occupied at {budgets[-1] // 1000}k |", "|---|---:|" + "---:|" * (len(budgets) + 1)]
+             "| configuration | seeds | " + " | ".join(f"return at {kilo(b)}" for b in budgets)
+             + f" | occupied at {kilo(budgets[-1])} |", "|---|---:|" + "---:|" * (len(budgets) + 1)]
 
     def cell(values):
         v = np.array([x for x in values if x == x])
@@ -1218,7 +1238,9 @@ def curves_main(argv):
     for d in a.runs_dirs:
         if not os.path.isdir(d):
             p.error(f"RUNS_DIR {d}: not a folder")
-    runs = [r for d in a.runs_dirs for r in load_runs(d) if not r["damaged"] and r["reached"] >= r["steps"]]
+    if len({os.path.realpath(d) for d in a.runs_dirs}) < len(a.runs_dirs):
+        p.error(f"RUNS_DIR: a folder is given twice ({' '.join(a.runs_dirs)}): its runs would count twice")
+    runs = [dict(r, study=d) for d in a.runs_dirs for r in load_runs(d) if not r["damaged"] and r["reached"] >= r["steps"]]
     envs = {r["env"] for r in runs}
     if len(envs) != 1:
         p.error(f"RUNS_DIR: expected finished runs of one task; got {sorted(envs) or 'none'}")
@@ -1228,6 +1250,11 @@ def curves_main(argv):
         rs = sorted((r for r in runs if r["replay"] == name), key=lambda r: r["seed"])
         if not rs:
             p.error(f"--configurations: no finished runs of {name!r} (present: {sorted({r['replay'] for r in runs})})")
+        studies = sorted({r["study"] for r in rs})
+        if len(studies) > 1:
+            p.error(f"--configurations: {name!r} has runs in {' and '.join(studies)}; name one folder for it")
+        if max(budgets) > min(r["steps"] for r in rs):
+            p.error(f"--budgets {max(budgets)} is beyond the {min(r['steps'] for r in rs)} steps of {name!r}'s runs")
         arms[name] = [evaluations(r, AGGREGATION[env]) for r in rs]
         occupied[name] = [c for c in (evaluations(r, AGGREGATION[env], "eval_occupied") for r in rs) if len(c[0])]
     for text in a.peer:
@@ -1235,6 +1262,8 @@ def curves_main(argv):
         curves = peer_curves(folder) if name and os.path.isdir(folder) else []
         if not curves:
             p.error(f"--peer {text}: expected NAME=DIR, DIR holding seed<k>/evaluations.csv")
+        if name in arms:
+            p.error(f"--peer {text}: {name!r} is a configuration or peer already; give the peer another NAME")
         arms[name] = curves
     text = curves_markdown(arms, occupied, budgets, env) + code_note([r for r in runs if r["replay"] in arms])
     write_text(a.out, text)
@@ -1298,6 +1327,8 @@ def coordinate_main(argv):
                    help="the table; the curves go beside it as FILE.png")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     a = p.parse_args(argv)
+    if not (math.isfinite(a.margin) and a.margin >= 0):
+        p.error(f"--margin must be a finite number >= 0 (how far above the nearest reference); got {a.margin}")
     if not a.out.endswith(".md"):
         p.error(f"--out must name a .md file; got {a.out}")
     if os.path.exists(a.out) and not a.overwrite:

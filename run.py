@@ -36,7 +36,7 @@ from pcper import CONSISTENCY_TARGET, CONTROLLERS, INDEXES, STRATEGIES
 from references import POLICIES, SCRIPTED, make_policy
 from training import (ALGOS, COORDINATION, READS, THREAD_CAP, CheckpointError, Run, RunBusy, check_progress,
                       code_version, episode_returns, first_line, hold_run, learner, next_action, read_config,
-                      single_run_config, task_env, truncate_csv, unread, updates_by, write_json)
+                      release_run, single_run_config, task_env, truncate_csv, unread, updates_by, write_json)
 
 # what --resume may be given: how far and how the run goes on, never what it is (config.json holds that)
 RESUME_FLAGS = ("--steps", "--stop-at", "--checkpoint-minutes", "--no-progress", "--restart")
@@ -511,7 +511,7 @@ def train_run(parser, args, argv, exit_on_stop=True):
         try:
             continue_in_folder(parser, run, args, saved)
         except SystemExit:  # refused: the folder is free again at once (a test's process goes on)
-            lock.close()
+            release_run(lock)
             raise
     if args.resume and args.steps != saved["steps"]:  # config.json says what the run is now
         write_json(os.path.join(run_dir, "config.json"), {**saved, "steps": args.steps,
@@ -539,7 +539,7 @@ def train_run(parser, args, argv, exit_on_stop=True):
             signal.signal(s, handler)
         if progress is not None:
             progress.close()
-        lock.close()
+        release_run(lock)
     if run.step < args.steps:
         why = f" ({run.stop_requested})" if run.stop_requested else ""
         print(f"stopped at step {run.step}{why}, checkpoint written; continue with: "

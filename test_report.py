@@ -402,12 +402,15 @@ def test_long_finds_each_plateau_and_the_order_at_each_budget(tmp_path, capsys):
     (["--budgets", "1k"], "--budgets must be comma-separated whole steps"),
     (["--budgets", "9000"], "is beyond the 4000 steps"),
     (["--budgets", "1000", "--window", "0"], "--window must be >= 1"),
-    (["--budgets", "1000", "--ours", "pcper"], "--ours, --other: no finished runs of ['pcper'] (present: ['per'])"),
+    (["--budgets", "1000", "--ours", "pcper"], "--ours, --other: no finished runs of ['pcper'] (present: ['per', "
+                                                "'uniform'])"),
+    (["--budgets", "1000", "--other", "per"], "--ours and --other name the same configuration ('per')"),
 ])
 def test_long_refuses_bad_input_in_one_line(tmp_path, capsys, flags, message):
     fake_run(tmp_path, "spread", "per", 0, [-12] * 40)
+    fake_run(tmp_path, "spread", "uniform", 0, [-12] * 40)
     with pytest.raises(SystemExit) as e:
-        run.main(["report", "long", str(tmp_path), "--ours", "per", "--other", "per", "--out",
+        run.main(["report", "long", str(tmp_path), "--ours", "per", "--other", "uniform", "--out",
                   str(tmp_path / "x.md"), *flags])
     err = capsys.readouterr().err
     assert e.value.code == 2 and message in err and len(err.strip().splitlines()) == 1 and not (tmp_path / "x.md").exists()
@@ -502,11 +505,17 @@ def test_report_curves_gives_each_arm_its_return_at_each_budget(tmp_path, monkey
     assert "| peer | 1 | -19.00 (n=1) | -15.00 (n=1) | – |" in text
     assert (tmp_path / "side.png").exists()
     capsys.readouterr()
+    fake_run(tmp_path / "theirs", "spread", "uniform", 0, [-20.0] * 10)
     for flags, message in ((["--peer", "x=/nowhere"], "--peer x=/nowhere"),
                            (["--configurations", "per"], "no finished runs of 'per'"),
-                           (["--budgets", "1000,500"], "--budgets must be positive and ascending")):
-        argv = ["report", "curves", str(tmp_path / "ours"), "--configurations", "uniform", "--budgets", "500,1000",
-                "--out", str(tmp_path / "other.md"), *flags]
+                           (["--budgets", "1000,500"], "--budgets must be positive and ascending"),
+                           (["--budgets", "500,2000"], "--budgets 2000 is beyond the 1000 steps of 'uniform'"),
+                           ([str(tmp_path / "ours")], "a folder is given twice"),
+                           ([str(tmp_path / "theirs")], "'uniform' has runs in"),
+                           (["--peer", f"uniform={tmp_path / 'peer'}"], "'uniform' is a configuration or peer already")):
+        folders = [f for f in flags if not f.startswith("-")] if not flags[0].startswith("-") else []
+        argv = ["report", "curves", str(tmp_path / "ours"), *folders, "--configurations", "uniform", "--budgets",
+                "500,1000", "--out", str(tmp_path / "other.md"), *flags[len(folders):]]
         with pytest.raises(SystemExit) as e:
             run.main(argv)
         err = capsys.readouterr().err
@@ -639,7 +648,24 @@ def test_confirm_and_noise_refuse_what_cannot_make_their_test(tmp_path, capsys):
                           (["confirm", str(tmp_path / "runs"), "--ours", "per", "--primary", "per"],
                            "must name different configurations"),
                           (["noise", str(tmp_path / "empty.json"), "--seeds-from", str(tmp_path / "runs")],
-                           "empty.json cannot be read")):
+                           "empty.json cannot be read"),
+                          (["noise", str(tmp_path / "e.json"), "--seeds-from", str(tmp_path / "runs"), "--block", "20"],
+                           "--block 20 is more than the 12 episodes"),
+                          (["noise", str(tmp_path / "e.json"), str(tmp_path / "e.json"), "--seeds-from",
+                            str(tmp_path / "runs")], "a file is given twice"),
+                          (["noise", str(tmp_path / "e.json"), "--seeds-from", str(tmp_path / "none")],
+                           "holds no runs"),
+                          (["noise", str(tmp_path / "hopper.json"), "--seeds-from", str(tmp_path / "runs")],
+                           "evaluations of hopper, but --seeds-from"),
+                          (["coordinate", str(tmp_path / "runs"), "--control", "per", "--margin", "nan"],
+                           "--margin must be a finite number >= 0"),
+                          (["coordinate", str(tmp_path / "runs"), "--control", "per", "--margin", "-100"],
+                           "--margin must be a finite number >= 0")):
+        (tmp_path / "none").mkdir(exist_ok=True)
+        evaluation = dict(env="spread", run_dir="r", step=1, episodes=12, seed=0,
+                          mean=dict(mean=-1.0, std=1.0, returns=[-1.0] * 12))
+        (tmp_path / "e.json").write_text(json.dumps(evaluation))
+        (tmp_path / "hopper.json").write_text(json.dumps(dict(evaluation, env="hopper", sum=evaluation["mean"])))
         (tmp_path / "empty.json").write_text("{}")
         with pytest.raises(SystemExit) as e:
             run.main(["report", *argv, "--out", str(tmp_path / "x.md")])
@@ -774,3 +800,7 @@ def test_a_report_names_the_commits_of_runs_made_from_different_code(tmp_path):
     import grid
     assert grid.same_experiment(config, edited) is False  # another seed
     assert grid.same_experiment(config, dict(config, commit="0123456789abcdef", dirty=True))  # the same run
+
+
+def test_a_budget_column_names_its_steps():
+    assert [report.kilo(b) for b in (1500, 2500, 25000, 100000, 400000)] == ["1.5k", "2.5k", "25k", "100k", "400k"]

@@ -737,9 +737,9 @@ def next_action(run_dir, steps, resume=False):
 
 def hold_run(run_dir):
     """Hold run_dir for this process alone: an exclusive lock on its run.lock, which the system
-    releases when the process ends, however it ends (a crash leaves no stale lock). Returns the open
-    lock file, to keep while the run goes; RunBusy if another process holds the folder, OSError if
-    the folder cannot be written."""
+    releases when the process ends, however it ends (a crash leaves the file, never a held lock).
+    Returns the open lock file, to keep while the run goes and give to release_run; RunBusy if
+    another process holds the folder, OSError if the folder cannot be written."""
     lock = open(os.path.join(run_dir, "run.lock"), "a")
     try:
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -748,6 +748,13 @@ def hold_run(run_dir):
         raise RunBusy(f"{run_dir} is in use by another process (a run or --resume of it is going on): wait for it "
                       "to end, or stop it") from None
     return lock
+
+
+def release_run(lock):
+    """Give up a folder hold_run held, removing its run.lock first: a folder left as it was found."""
+    with contextlib.suppress(OSError):  # gone already, or a folder made read-only meanwhile
+        os.remove(lock.name)
+    lock.close()
 
 
 class RunBusy(Exception):
