@@ -761,6 +761,23 @@ def pooled_seed_sd(table):
     return (float(np.sqrt(sum(d * v for d, v in spreads) / dof)) if dof else float("nan")), dof
 
 
+def parse_once(p, argv):
+    """p.parse_args(argv), with a flag given twice refused in one line (argparse would let the last
+    one win without a word); flags that gather their values (--env-option, --peer) may repeat."""
+    actions = {o: a for a in p._actions for o in a.option_strings}
+    seen = {}
+    for token in argv:
+        flag = token.split("=", 1)[0]
+        action = actions.get(flag)
+        if action is None or isinstance(action, argparse._AppendAction):
+            continue
+        if action.dest in seen:
+            p.error(f"{flag} is given twice{f' (as {seen[action.dest]} too)' if seen[action.dest] != flag else ''}: "
+                    "give each flag once")
+        seen[action.dest] = flag
+    return p.parse_args(argv)
+
+
 def subcommand_parser(name, description, runs=False):
     """`run.py report NAME`'s parser: a bad argument is one line and exit status 2, no usage dump;
     with runs, its first argument is the study's folder of runs."""
@@ -861,7 +878,7 @@ def noise_main(argv):
     p.add_argument("--seeds-from", required=True, metavar="RUNS_DIR", help="the study whose seed SD to compare with")
     p.add_argument("--block", type=int, default=10, help="episodes in one evaluation of the study (default: 10)")
     p.add_argument("--out", required=True, type=writable_file, metavar="FILE.md", help="a new file for the table")
-    a = p.parse_args(argv)
+    a = parse_once(p, argv)
     if os.path.exists(a.out):
         p.error(f"--out {a.out} exists already; name a new file")
     if not os.path.isdir(a.seeds_from):
@@ -959,7 +976,7 @@ def confirm_main(argv):
     p.add_argument("--curve", action="store_true", help="also compare ours and primary on the curve mean (secondary)")
     p.add_argument("--out", required=True, type=writable_file, metavar="FILE.md", help="where to write the result")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
-    a = p.parse_args(argv)
+    a = parse_once(p, argv)
     if not os.path.isdir(a.runs_dir):
         p.error(f"{a.runs_dir}: not a folder")
     if os.path.exists(a.out) and not a.overwrite:
@@ -1127,7 +1144,7 @@ def long_main(argv):
                    help="where to write the result; the figure goes "
                    "beside it as FILE.png")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
-    a = p.parse_args(argv)
+    a = parse_once(p, argv)
     budgets = budgets_and_out(p, a)
     if a.ours == a.other:
         p.error(f"--ours and --other name the same configuration ({a.ours!r}): give two")
@@ -1233,7 +1250,7 @@ def curves_main(argv):
     p.add_argument("--out", required=True, type=writable_file, metavar="FILE.md",
                    help="the table; the figure goes beside it as FILE.png")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
-    a = p.parse_args(argv)
+    a = parse_once(p, argv)
     budgets = budgets_and_out(p, a)
     for d in a.runs_dirs:
         if not os.path.isdir(d):
@@ -1326,7 +1343,7 @@ def coordinate_main(argv):
     p.add_argument("--out", required=True, type=writable_file, metavar="FILE.md",
                    help="the table; the curves go beside it as FILE.png")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
-    a = p.parse_args(argv)
+    a = parse_once(p, argv)
     if not (math.isfinite(a.margin) and a.margin >= 0):
         p.error(f"--margin must be a finite number >= 0 (how far above the nearest reference); got {a.margin}")
     if not a.out.endswith(".md"):
@@ -1379,7 +1396,7 @@ def main(argv=None):
                    "(<task>.json, from python run.py random; default: results/random)")
     p.add_argument("--overwrite", action="store_true", help="replace the report in an --out folder that has one "
                    "(RUNS_DIR/report, the default, is always re-drawn)")
-    a = p.parse_args(argv)
+    a = parse_once(p, argv)
     if not os.path.isdir(a.runs_dir):
         p.error(f"{a.runs_dir}: not a folder")
     if not 0 < a.final_fraction <= 1:

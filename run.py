@@ -640,7 +640,9 @@ def run_grid(parser, args, argv):
         parser.error(str(e))
     where = f"on Ray ({args.ray})" if args.ray else f"{args.workers} at a time"
     print(f"grid: {len(jobs)} run(s) to do, {where}", file=sys.stderr)
-    commands = [[sys.executable, os.path.abspath(__file__), *job, "--no-progress"] for job in jobs]
+    # no progress bars from the workers (they would interleave), each flag given once
+    commands = [[sys.executable, os.path.abspath(__file__), *job] + ([] if "--no-progress" in job else ["--no-progress"])
+                for job in jobs]
     stopped = False
     if args.ray:
         codes = grid.run_on_ray(commands, args.ray, args.threads)
@@ -681,7 +683,7 @@ def random_play(argv):
                    help="the folder for the file (default: results/random for --policy "
                    "random, results/reference otherwise)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing file")
-    a = p.parse_args(argv)
+    a = report.parse_once(p, argv)
     if a.policy in SCRIPTED and a.env != "spread":
         p.error(f"--policy {a.policy} steers to Simple Spread's landmarks: it needs --env spread")
     out = a.out if a.out is not None else report.RANDOM_DIR if a.policy == "random" else report.REFERENCE_DIR
@@ -740,7 +742,7 @@ def evaluate_run(argv):
                    help="the evaluation episodes' seed (default: the run's, i.e. the episodes it was evaluated on)")
     p.add_argument("--out", default=None, type=report.writable_file, metavar="FILE.json",
                    help="also write the figures to this new file")
-    a = p.parse_args(argv)
+    a = report.parse_once(p, argv)
     config_path, checkpoint = (os.path.join(a.run_dir, name) for name in ("config.json", "checkpoint.pt"))
     if not os.path.isfile(config_path):
         p.error(f"RUN_DIR {a.run_dir}: needs config.json there (a run folder)")
@@ -806,7 +808,7 @@ def main(argv=None):
         return evaluate_run(argv[1:])
     parser = build_parser()
     argv = ray_address_apart(argv)
-    args = parser.parse_args(argv)
+    args = report.parse_once(parser, argv)
     if args.resume:
         return train_run(parser, args, argv).dir
     if args.runs_dir is None:

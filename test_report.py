@@ -16,7 +16,7 @@ from scipy import stats as sp_stats
 import report
 import run
 import stats
-from test_run import HERE, TINY, rows
+from test_run import HERE, TINY, once, rows
 
 
 def test_grid_expansion():
@@ -410,8 +410,8 @@ def test_long_refuses_bad_input_in_one_line(tmp_path, capsys, flags, message):
     fake_run(tmp_path, "spread", "per", 0, [-12] * 40)
     fake_run(tmp_path, "spread", "uniform", 0, [-12] * 40)
     with pytest.raises(SystemExit) as e:
-        run.main(["report", "long", str(tmp_path), "--ours", "per", "--other", "uniform", "--out",
-                  str(tmp_path / "x.md"), *flags])
+        run.main(["report", "long", str(tmp_path), *once("--ours", "per", "--other", "uniform", "--out",
+                                                          str(tmp_path / "x.md"), *flags)])
     err = capsys.readouterr().err
     assert e.value.code == 2 and message in err and len(err.strip().splitlines()) == 1 and not (tmp_path / "x.md").exists()
 
@@ -514,8 +514,8 @@ def test_report_curves_gives_each_arm_its_return_at_each_budget(tmp_path, monkey
                            ([str(tmp_path / "theirs")], "'uniform' has runs in"),
                            (["--peer", f"uniform={tmp_path / 'peer'}"], "'uniform' is a configuration or peer already")):
         folders = [f for f in flags if not f.startswith("-")] if not flags[0].startswith("-") else []
-        argv = ["report", "curves", str(tmp_path / "ours"), *folders, "--configurations", "uniform", "--budgets",
-                "500,1000", "--out", str(tmp_path / "other.md"), *flags[len(folders):]]
+        argv = ["report", "curves", str(tmp_path / "ours"), *folders, *once("--configurations", "uniform", "--budgets",
+                "500,1000", "--out", str(tmp_path / "other.md"), *flags[len(folders):])]
         with pytest.raises(SystemExit) as e:
             run.main(argv)
         err = capsys.readouterr().err

@@ -22,8 +22,28 @@ TINY = ("--learning-starts 40 --hidden 16 --batch-size 16 --buffer-size 2000 --e
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
+def tiny(*flags):
+    """TINY and then flags, each flag once (once)."""
+    return once(*TINY, *flags)
+
+
+def once(*tokens):
+    """A command line with each flag once: where a flag comes twice (a test's own after a base's),
+    the last stays, as the test means it; run.py itself refuses a flag given twice."""
+    switches = run.switches(run.build_parser())
+    pairs, k = [], 0
+    while k < len(tokens):
+        takes_value = tokens[k] not in switches and "=" not in tokens[k] and k + 1 < len(tokens) \
+            and not tokens[k + 1].startswith("--")
+        pairs.append(tokens[k:k + 1 + takes_value])
+        k += 1 + takes_value
+    name = lambda pair: pair[0].split("=", 1)[0]
+    last = {name(p): i for i, p in enumerate(pairs)}
+    return [t for i, p in enumerate(pairs) if name(p) == "--env-option" or last[name(p)] == i for t in p]
+
+
 def train(tmp_path, *flags):
-    return run.main([*TINY, "--runs-dir", str(tmp_path), *flags])
+    return run.main(tiny("--runs-dir", str(tmp_path), *flags))
 
 
 def rows(run_dir, name="progress.csv"):
@@ -265,7 +285,7 @@ def uninterrupted(tmp_path_factory):
 
 
 def start_child(tmp_path, *flags):
-    cmd = [sys.executable, os.path.join(HERE, "run.py"), *TINY, "--runs-dir", str(tmp_path), *LONG, *flags]
+    cmd = [sys.executable, os.path.join(HERE, "run.py"), *tiny("--runs-dir", str(tmp_path), *LONG, *flags)]
     return subprocess.Popen(cmd, cwd=HERE, stderr=subprocess.PIPE, text=True)
 
 
@@ -602,8 +622,23 @@ def test_evaluation_defaults_are_per_task():
 
 # --- what a new user types: each refusal is one line, before anything starts ---------------------
 
+def test_a_flag_given_twice_is_refused_not_the_last_taken(tmp_path, capsys):
+    for argv, message in (([*TINY, "--steps", "60", "--steps", "70"], "--steps is given twice: give each flag once"),
+                          ([*TINY, "--steps", "60", "--total-timesteps=70"], "--total-timesteps is given twice (as "
+                                                                             "--steps too)"),
+                          (["report", "curves", str(tmp_path), "--budgets", "1", "--budgets", "2"], "--budgets is "
+                                                                                                   "given twice"),
+                          (["random", "--env", "spread", "--env", "hopper"], "--env is given twice"),
+                          (["evaluate", str(tmp_path), "--episodes", "5", "--episodes", "6"], "--episodes is given")):
+        assert message in fails(capsys, [*argv, "--runs-dir", str(tmp_path / "runs")] if argv[0] == "--learning-starts"
+                                else argv)
+    assert not (tmp_path / "runs").exists()
+    d = train(tmp_path / "ok", "--steps", "60", "--env-option", "N=2", "--env-option", "max_cycles=10")  # they gather
+    assert training.read_config(os.path.join(d, "config.json"))["env_option"] == [["N", 2], ["max_cycles", 10]]
+
+
 @pytest.mark.parametrize("flags, message", [
-    (["--ray", "--steps", "160"], "--ray runs a grid's runs as Ray tasks; a single run has none"),
+    (["--ray"], "--ray runs a grid's runs as Ray tasks; a single run has none"),
     (["--workers", "2"], "--workers sets how many of a grid's runs go at once"),
     (["--seed", "7", "--seeds", "2"], "--seed and --seeds: give one seed"),
     (["--window-frac", "0.3"], "--window-frac applies to --controller quantile with pc or pcper only"),
@@ -813,20 +848,20 @@ def test_a_slow_many_thread_update_makes_auto_drop_to_one_thread(tmp_path, monke
             time.sleep(0.02)
     monkeypatch.setattr(training.Run, "learn", slow_when_threaded)
     flags = run.strip_flags(TINY, ["--threads"])
-    auto = run.main([*flags, "--runs-dir", str(tmp_path / "a"), "--steps", "100", "--log-every", "20"])
+    auto = run.main(once(*flags, "--runs-dir", str(tmp_path / "a"), "--steps", "100", "--log-every", "20"))
     assert [r["threads"] for r in rows(auto, "timing.csv")][-2:] == ["1", "1"]
-    one = run.main([*TINY, "--runs-dir", str(tmp_path / "b"), "--steps", "100", "--log-every", "20"])
+    one = run.main(tiny("--runs-dir", str(tmp_path / "b"), "--steps", "100", "--log-every", "20"))
     assert open(os.path.join(auto, "progress.csv")).read() == open(os.path.join(one, "progress.csv")).read()
 
 
 def test_workers_times_threads_above_the_cores_is_refused(tmp_path, capsys):
     cores = len(os.sched_getaffinity(0))
-    assert "is more than the" in fails(capsys, [*TINY, "--runs-dir", str(tmp_path), "--seeds", "2",
-                                               "--workers", str(cores), "--threads", "2"])
+    assert "is more than the" in fails(capsys, tiny("--runs-dir", str(tmp_path), "--seeds", "2",
+                                                   "--workers", str(cores), "--threads", "2"))
 
 
 def test_two_threads_give_the_same_progress_csv_for_the_same_seed(tmp_path):
-    a, b = (run.main([*TINY, "--runs-dir", str(tmp_path / k), "--steps", "120", "--threads", "2"]) for k in "ab")
+    a, b = (run.main(tiny("--runs-dir", str(tmp_path / k), "--steps", "120", "--threads", "2")) for k in "ab")
     assert open(os.path.join(a, "progress.csv")).read() == open(os.path.join(b, "progress.csv")).read()
 
 

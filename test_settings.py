@@ -10,7 +10,7 @@ import run
 import training
 from masac import MASAC
 from pcper import ReplayBuffer
-from test_run import TINY, fails, rows, train
+from test_run import fails, rows, tiny, train
 
 GAMMA = 0.5
 
@@ -147,5 +147,5 @@ def test_the_settings_reach_config_json_and_the_learner(tmp_path):
     (["--train-frequency", "30", "--steps", "59"], "--train-frequency 30: no step after --learning-starts 40"),
 ])
 def test_bad_values_of_the_settings_are_one_line(tmp_path, capsys, flags, message):
-    assert message in fails(capsys, [*TINY, "--runs-dir", str(tmp_path / "runs"), "--steps", "60", *flags])
+    assert message in fails(capsys, tiny("--runs-dir", str(tmp_path / "runs"), "--steps", "60", *flags))
     assert not (tmp_path / "runs").exists()
