@@ -662,7 +662,11 @@ def run_grid(parser, args, argv):
     failed = [job for job, code in zip(jobs, codes) if code != 0]
     if failed:
         raise SystemExit(f"grid: {len(failed)} run(s) failed: {failed}")
-    out = report.write_report(args.runs_dir, os.path.join(args.runs_dir, "report"))
+    try:
+        out = report.write_report(args.runs_dir, os.path.join(args.runs_dir, "report"))
+    except ValueError as e:  # no run has logged a row yet (every one stopped before it)
+        print(f"grid: no report ({e}); the same command continues the grid", file=sys.stderr)
+        return None
     print(f"grid: report written to {out}", file=sys.stderr)
     return out
 

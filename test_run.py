@@ -896,6 +896,12 @@ def test_evaluation_runs_on_one_thread_and_training_gets_its_threads_back():
         torch.set_num_threads(before)
 
 
+def test_a_grid_whose_runs_all_stop_before_their_first_row_says_so_in_one_line(tmp_path, capsys):
+    assert run.main(tiny("--runs-dir", str(tmp_path), "--steps", "200", "--seeds", "0-1", "--stop-at", "10")) is None
+    err = capsys.readouterr().err
+    assert "grid: no report (no runs (config.json + progress.csv) under" in err and "continues the grid" in err
+
+
 def test_a_grid_resumes_with_its_own_launch_flags():
     import types
     args = types.SimpleNamespace(steps=300, checkpoint_minutes=2.5, stop_at=250, progress=False)
