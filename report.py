@@ -146,6 +146,8 @@ def code_note(runs):
 def damage(rows, header):
     """What is wrong with a progress.csv's rows (dicts from csv.DictReader), or None: a line with
     more or fewer fields than the header, or a step that is not a whole number."""
+    if "step" not in header:
+        return "progress.csv has no step column (not a run's rows)"
     for k, r in enumerate(rows, start=2):
         if None in r:
             return f"line {k} has {len(header) + len(r[None])} fields, the header {len(header)}"

@@ -35,8 +35,9 @@ from envs import OPTION_RANGES, TASKS, make_env
 from pcper import CONSISTENCY_TARGET, CONTROLLERS, INDEXES, STRATEGIES
 from references import POLICIES, SCRIPTED, make_policy
 from training import (ALGOS, COORDINATION, READS, THREAD_CAP, CheckpointError, Run, RunBusy, check_progress,
-                      code_version, episode_returns, first_line, hold_run, learner, next_action, read_config,
-                      release_run, single_run_config, task_env, truncate_csv, unread, updates_by, write_json)
+                      code_version, config_changes, episode_returns, first_line, hold_run, learner, next_action,
+                      read_config, release_run, single_run_config, task_env, truncate_csv, unread, updates_by,
+                      write_json)
 
 # what --resume may be given: how far and how the run goes on, never what it is (config.json holds that)
 RESUME_FLAGS = ("--steps", "--stop-at", "--checkpoint-minutes", "--no-progress", "--restart")
@@ -469,7 +470,18 @@ def resumed_args(parser, args, argv):
         except (argparse.ArgumentTypeError, ValueError, TypeError) as e:
             parser.error(f"--resume {run_dir}: config.json's {action.dest} = {value!r} is not a valid "
                          f"{action.option_strings[0]} ({e})")
-    check_args(from_config, resumed)
+    try:
+        check_args(from_config, resumed)
+    except TypeError as e:  # a setting of the wrong kind (a null number): the checkpoint's settings say which
+        wrong = first_line(e)
+    else:
+        wrong = None
+    changed = config_changes(run_dir, saved)
+    if changed:  # the networks, the buffer and the loop were made with the checkpoint's settings
+        parser.error(f"--resume {run_dir}: config.json's {', '.join(changed)} differ from the settings the run's "
+                     "checkpoint was written with: put the run's config.json back")
+    if wrong:
+        parser.error(f"--resume {run_dir}: config.json holds a setting of the wrong kind ({wrong})")
     return resumed, saved
 
 

@@ -804,3 +804,12 @@ def test_a_report_names_the_commits_of_runs_made_from_different_code(tmp_path):
 
 def test_a_budget_column_names_its_steps():
     assert [report.kilo(b) for b in (1500, 2500, 25000, 100000, 400000)] == ["1.5k", "2.5k", "25k", "100k", "400k"]
+
+
+def test_a_report_sets_aside_a_progress_csv_that_is_not_a_runs(tmp_path):
+    good = run.main([*TINY, "--runs-dir", str(tmp_path), "--steps", "60", "--seed", "0"])
+    bad = run.main([*TINY, "--runs-dir", str(tmp_path), "--steps", "60", "--seed", "1"])
+    open(os.path.join(bad, "progress.csv"), "w").write("\x00\x01 garbage\nmore,garbage\n")
+    runs = {r["dir"]: r for r in report.load_runs(str(tmp_path))}
+    assert runs[bad]["damaged"] == "progress.csv has no step column (not a run's rows)" and not runs[good]["damaged"]
+    report.write_report(str(tmp_path), str(tmp_path / "report"))  # the good run's report, no KeyError

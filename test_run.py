@@ -493,6 +493,10 @@ def finished(tmp_path_factory):
     ("config-hidden", [], "config.json's hidden = 'big' is not a valid --hidden"),
     (None, ["--steps", "30"], "--steps 30 is not above --learning-starts 40: the run would never train (the run's "
                               "settings come from its config.json)"),
+    ("progress-repeated", [], "a row at step 50 is followed by one at the same or an earlier step"),
+    ("timing-garbage", [], "timing.csv is damaged (not a run's timing rows)"),
+    ("config-edited", [], "config.json's env_option, gamma, replay, threads differ from the settings the run's checkpoint"),
+    ("config-null", [], "config.json's gamma differ from the settings"),
 ])
 def test_bad_resume_is_one_line_and_changes_nothing(tmp_path, capsys, finished, damage, flags, message):
     import shutil
@@ -521,6 +525,16 @@ def test_bad_resume_is_one_line_and_changes_nothing(tmp_path, capsys, finished, 
     elif damage == "progress-truncated":
         lines = (run_dir / "progress.csv").read_text().splitlines(keepends=True)
         (run_dir / "progress.csv").write_text("".join(lines[:2]))  # the header and the row at 50
+    elif damage == "progress-repeated":
+        lines = (run_dir / "progress.csv").read_text().splitlines(keepends=True)
+        (run_dir / "progress.csv").write_text("".join(lines[:2] + lines[1:]))  # the row at 50 twice
+    elif damage == "timing-garbage":
+        (run_dir / "timing.csv").write_text("\x00\x01 garbage\nmore,garbage\n")
+    elif damage in ("config-edited", "config-null"):
+        config = json.loads((run_dir / "config.json").read_text())
+        config.update(gamma=0.95, replay="uniform", threads=99, env_option=[["N", 4]]) if damage == "config-edited" \
+            else config.update(gamma=None)
+        (run_dir / "config.json").write_text(json.dumps(config))
     elif damage in ("config-gamma", "config-hidden"):
         config = json.loads((run_dir / "config.json").read_text())
         config.update(gamma=5) if damage == "config-gamma" else config.update(hidden="big")

@@ -212,6 +212,7 @@ class Run:
                      episode_return=self.episode_return, finished=self.finished, last_eval=self.last_eval,
                      losses=self.losses, dropped=self.dropped, diagnostics=self.diagnostics, fidelity=self.fidelity,
                      learner=self.learner.checkpoint(), torch_rng=torch.get_rng_state(),
+                     config=single_run_config(self.args),
                      cuda_rng=torch.cuda.get_rng_state_all() if self.on_cuda() else None,
                      buffer_added=self.buffer.n_added)
         tmp = os.path.join(self.dir, "checkpoint.pt.tmp")
@@ -663,10 +664,28 @@ def check_progress(run_dir, step, log_every, eval_every):
     if not lines or not lines[0].startswith("step,") or not all(s.isdigit() for s in steps):
         raise CheckpointError(f"{path} is damaged (not the rows of a run): put the run's file back, or give "
                               "--restart to start the run over")
+    repeated = next((a for a, b in zip(steps, steps[1:]) if int(b) <= int(a)), None)
+    if repeated is not None:  # one row per step, in order: a repeated row is a copy or a merge of two files
+        raise CheckpointError(f"{path} is damaged (a row at step {repeated} is followed by one at the same or an "
+                              "earlier step): put the run's file back, or give --restart to start the run over")
+    check_timing(run_dir)
     last = max((int(s) for s in steps if int(s) <= step), default=0)
     if last < expected:
         raise CheckpointError(f"{path} ends at step {last}, but the checkpoint is at step {step} (rows up to "
                               f"{expected} were written): put the whole file back, or give --restart to start over")
+
+
+def check_timing(run_dir):
+    """Raise CheckpointError, naming timing.csv, if the run's timing.csv is there but not a run's
+    (a resume would append to it and cut it at the checkpoint's step)."""
+    path = os.path.join(run_dir, "timing.csv")
+    if not os.path.isfile(path):
+        return
+    with open(path, newline="") as f:
+        lines = [line for line in f.read().splitlines(keepends=True) if line.endswith("\n")]
+    if not lines or not lines[0].startswith("step,") or not all(line.split(",", 1)[0].isdigit() for line in lines[1:]):
+        raise CheckpointError(f"{path} is damaged (not a run's timing rows): delete it to start it afresh (only "
+                              "wall-clock figures are in it), or give --restart to start the run over")
 
 
 def truncate_csv(path, step):
@@ -703,6 +722,25 @@ def checkpoint_step(run_dir):
         return int(torch.load(path, weights_only=False)["step"])
     except Exception:  # truncated or foreign
         return 0
+
+
+# what a run's config.json may say differently from its checkpoint: how far it goes, where its folder is,
+# the code that made it
+FREE_ON_RESUME = ("steps", "runs_dir", "commit", "dirty")
+
+
+def config_changes(run_dir, config):
+    """The settings (sorted keys) in which config (config.json's, as read_config reads it) differs
+    from the settings run_dir's checkpoint.pt was written with, FREE_ON_RESUME aside; [] for a
+    checkpoint from before they were kept, or none at all (resuming it says what is wrong)."""
+    path = os.path.join(run_dir, "checkpoint.pt")
+    try:
+        saved = torch.load(path, weights_only=False).get("config") if os.path.isfile(path) else None
+    except Exception:  # truncated or foreign: the resume's load names it
+        return []
+    if not isinstance(saved, dict):
+        return []
+    return sorted(k for k in set(saved) | set(config) if k not in FREE_ON_RESUME and saved.get(k) != config.get(k))
 
 
 def run_state(run_dir):
