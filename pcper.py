@@ -1530,9 +1530,14 @@ def _save(buf, path):
                 last=buf._last, bit_generator=type(buf.rng.bit_generator).__name__,
                 rng=buf.rng.bit_generator.state)
     tmp = f"{path}.tmp"
-    with open(tmp, "wb") as f:
-        np.savez(f, meta=np.array(json.dumps(meta)), **arrays)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, meta=np.array(json.dumps(meta)), **arrays)
+        os.replace(tmp, path)
+    except BaseException:  # a full disk: no half file left to fill it further
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
 
 
 def _load(cls, path):

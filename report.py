@@ -13,6 +13,7 @@ the window fraction); the file names get the task (and the budget) as a suffix w
 
 import argparse
 import csv
+import errno
 import json
 import math
 import os
@@ -49,6 +50,32 @@ REFERENCE_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "result
 
 
 # --- where results go: checked when the command line is read, before any work -----------------
+
+def write_atomically(path, write, mode="w"):
+    """Write path by write(file) into path.tmp, then rename it over path: a crash or a full disk
+    leaves the old file or the new one, never half of one, and no temp file behind."""
+    tmp = f"{path}.tmp"
+    try:
+        with open(tmp, mode) as f:
+            write(f)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def no_space(error):
+    """The one line for an OSError that is a full disk, naming the file system (its mount point), or
+    None for any other error."""
+    if getattr(error, "errno", None) != errno.ENOSPC:
+        return None
+    where = os.path.abspath(error.filename or ".")
+    while not os.path.ismount(where):
+        where = os.path.dirname(where)
+    return (f"no space left on {where} (writing {error.filename}): free some and run the command again; every "
+            "file written before is whole (results, checkpoints)")
+
 
 def writable_folder(text):
     """An argparse type: a folder that exists or can be made, and can be written."""
@@ -728,8 +755,8 @@ def write_report(runs_dir, out, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
     if not runs:
         raise ValueError(f"no runs (config.json + progress.csv) under {runs_dir}")
     os.makedirs(out, exist_ok=True)
-    with open(os.path.join(out, "table.md"), "w") as f:
-        f.write(table_markdown(runs, fraction, random_dir) + code_note([r for r in runs if not r["damaged"]]))
+    text = table_markdown(runs, fraction, random_dir) + code_note([r for r in runs if not r["damaged"]])
+    write_atomically(os.path.join(out, "table.md"), lambda f: f.write(text))
     table, _, _ = cells(runs, fraction)
     for env, budget in table:
         several = len([1 for e, _ in table if e == env]) > 1
@@ -870,8 +897,7 @@ def study_episodes(runs):
 def write_text(path, text):
     """Write a subcommand's --out file, making its folder first."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "w") as f:
-        f.write(text)
+    write_atomically(path, lambda f: f.write(text))
 
 
 def noise_main(argv):

@@ -815,7 +815,18 @@ def ray_address_apart(argv):
 
 
 def main(argv=None):
-    argv = sys.argv[1:] if argv is None else list(argv)
+    """The command line: a run, a grid, or a subcommand (report, random, evaluate). A full disk ends
+    it in one line (exit status 1), every file written before it whole."""
+    try:
+        return dispatch(sys.argv[1:] if argv is None else list(argv))
+    except OSError as e:
+        line = report.no_space(e)
+        if line is None:
+            raise
+        raise SystemExit(line) from None
+
+
+def dispatch(argv):
     if argv[:1] == ["report"]:
         return report.main(argv[1:])
     if argv[:1] == ["random"]:

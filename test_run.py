@@ -407,6 +407,44 @@ def test_resume_in_a_folder_that_cannot_be_written_is_one_line(tmp_path, capsys,
     assert "the folder cannot be written (PermissionError" in fails(capsys, ["--resume", run_dir, "--no-progress"])
 
 
+@pytest.mark.parametrize("where", ["random", "report", "checkpoint"])
+def test_a_full_disk_is_one_line_and_leaves_no_half_file(tmp_path, capsys, monkeypatch, where):
+    import errno
+    import json as json_module
+    import report as report_module
+    full = OSError(errno.ENOSPC, "No space left on device")
+    if where == "checkpoint":
+        run_dir = train(tmp_path, "--steps", "250", "--stop-at", "100")
+        before = {p: open(os.path.join(run_dir, p), "rb").read() for p in os.listdir(run_dir)}
+
+        def save(obj, f):
+            f.write(b"part of a checkpoint")
+            full.filename = f.name
+            raise full
+        monkeypatch.setattr(training.torch, "save", save)
+        argv = ["--resume", run_dir, "--stop-at", "150", "--no-progress"]
+    else:
+        def dump(*args, **kwargs):
+            full.filename = args[1].name
+            raise full
+        monkeypatch.setattr(json_module, "dump", dump)
+        monkeypatch.setattr(report_module, "write_text", lambda path, text: report_module.write_atomically(
+            path, lambda f: dump(None, f)))
+        os.makedirs(tmp_path / "out")
+        argv = (["random", "--env", "spread", "--episodes", "2", "--out", str(tmp_path / "out")] if where == "random"
+                else ["report", "coordinate", os.path.join(HERE, "results", "spread_settings", "runs"), "--control",
+                      "uniform", "--out", str(tmp_path / "out" / "c.md")])
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as stop:
+        run.main(argv)
+    assert str(stop.value.code).startswith("no space left on /") and ".tmp)" in str(stop.value.code)
+    if where == "checkpoint":  # the checkpoint and buffer of step 100 are whole; the rows after them are kept
+        assert open(os.path.join(run_dir, "checkpoint.pt"), "rb").read() == before["checkpoint.pt"]
+        assert sorted(p for p in os.listdir(run_dir) if p.endswith((".tmp", ".npz"))) == ["buffer-100.npz"]
+    else:
+        assert os.listdir(tmp_path / "out") == []
+
+
 def torch_step(run_dir):
     return training.checkpoint_step(str(run_dir))
 

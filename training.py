@@ -25,6 +25,7 @@ from envs import benchmark_mpe, coordination, make_env
 from masac import MASAC
 from matd3 import MATD3
 from pcper import STRATEGIES, ReplayBuffer
+from report import write_atomically
 
 # the learners, and the drift kind of the snapshot each stores: KL for MASAC's Gaussians, L2 for MATD3
 ALGOS = {"masac": "gaussian", "matd3": "deterministic"}
@@ -208,16 +209,18 @@ class Run:
         buffer_file = f"buffer-{self.step}.npz"
         self.buffer.save(os.path.join(self.dir, buffer_file))
         state = dict(step=self.step, episode=self.episode, episode_actions=self.episode_actions, pending=self.pending,
-                     buffer_file=buffer_file,
-                     episode_return=self.episode_return, finished=self.finished, last_eval=self.last_eval,
-                     losses=self.losses, dropped=self.dropped, diagnostics=self.diagnostics, fidelity=self.fidelity,
-                     learner=self.learner.checkpoint(), torch_rng=torch.get_rng_state(),
+                     buffer_file=buffer_file, episode_return=self.episode_return, finished=self.finished,
+                     last_eval=self.last_eval, losses=self.losses, dropped=self.dropped, diagnostics=self.diagnostics,
+                     fidelity=self.fidelity, learner=self.learner.checkpoint(), torch_rng=torch.get_rng_state(),
                      config=single_run_config(self.args),
                      cuda_rng=torch.cuda.get_rng_state_all() if self.on_cuda() else None,
                      buffer_added=self.buffer.n_added)
-        tmp = os.path.join(self.dir, "checkpoint.pt.tmp")
-        torch.save(state, tmp)
-        os.replace(tmp, os.path.join(self.dir, "checkpoint.pt"))
+        try:
+            write_atomically(os.path.join(self.dir, "checkpoint.pt"), lambda f: torch.save(state, f), "wb")
+        except BaseException:  # the old pair stays; the new buffer file, which nothing names, goes
+            if self.saved_step != self.step:
+                os.remove(os.path.join(self.dir, buffer_file))
+            raise
         for name in os.listdir(self.dir):
             if name.startswith("buffer-") and name != buffer_file:
                 os.remove(os.path.join(self.dir, name))
@@ -617,10 +620,8 @@ def read_config(path):
 
 
 def write_json(path, data):
-    """Write data to path atomically: a crash leaves the old file or the new one, never half of one."""
-    with open(f"{path}.tmp", "w") as f:
-        json.dump(data, f, indent=1)
-    os.replace(f"{path}.tmp", path)
+    """Write data to path atomically: a crash or a full disk leaves the old file or the new one."""
+    write_atomically(path, lambda f: json.dump(data, f, indent=1))
 
 
 def single_run_config(args):
@@ -697,8 +698,7 @@ def truncate_csv(path, step):
         lines = f.read().splitlines(keepends=True)
     complete = [line for line in lines if line.endswith("\n")]
     keep = complete[:1] + [line for line in complete[1:] if int(line.split(",", 1)[0]) <= step]
-    with open(path, "w", newline="") as f:
-        f.writelines(keep)
+    write_atomically(path, lambda f: f.writelines(keep))  # a full disk must not leave the rows half written
 
 
 def logged_step(run_dir):
