@@ -766,7 +766,8 @@ def evaluate_run(argv):
         p.error(f"RUN_DIR {a.run_dir}: has no checkpoint.pt to evaluate (checkpoints are not committed with results)")
     if a.out is not None and os.path.exists(a.out):
         p.error(f"--out {a.out} exists already; name a new file")
-    if a.out is not None and os.path.abspath(a.out).startswith(os.path.abspath(a.run_dir) + os.sep):
+    # through links too: a linked folder's files are the run's
+    if a.out is not None and os.path.realpath(a.out).startswith(os.path.realpath(a.run_dir) + os.sep):
         p.error(f"--out {a.out} is inside RUN_DIR, which evaluate does not change; name a file elsewhere")
     try:
         config = read_config(config_path)

@@ -648,6 +648,9 @@ def test_evaluate_bad_input_is_one_line(tmp_path, capsys, finished):
     (tmp_path / "taken.json").write_text("{}")
     assert "exists already" in fails(capsys, ["evaluate", finished, "--out", str(tmp_path / "taken.json")])
     assert "is inside RUN_DIR" in fails(capsys, ["evaluate", finished, "--out", os.path.join(finished, "e.json")])
+    os.symlink(finished, tmp_path / "link")  # the run's folder under another name
+    assert "is inside RUN_DIR" in fails(capsys, ["evaluate", finished, "--out", str(tmp_path / "link" / "e.json")])
+    assert not os.path.exists(os.path.join(finished, "e.json"))
 
 
 def test_every_evaluation_reaches_progress_csv(tmp_path):
