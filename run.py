@@ -31,6 +31,7 @@ from scipy import stats as scipy_stats
 
 import grid
 import report
+import studies
 from envs import OPTION_RANGES, TASKS, make_env
 from pcper import CONSISTENCY_TARGET, CONTROLLERS, INDEXES, STRATEGIES
 from references import POLICIES, SCRIPTED, make_policy
@@ -828,8 +829,8 @@ def main(argv=None):
 
 
 def dispatch(argv):
-    if argv[:1] == ["report"]:
-        return report.main(argv[1:])
+    if argv[:1] == ["report"]:  # the paper's outputs, or a study command (studies.py)
+        return (studies.main if argv[1:2] and argv[1] in studies.COMMANDS else report.main)(argv[1:])
     if argv[:1] == ["random"]:
         return random_play(argv[1:])
     if argv[:1] == ["evaluate"]:

@@ -14,6 +14,7 @@ import pytest
 from scipy import stats as sp_stats
 
 import report
+import studies
 import run
 import stats
 from test_run import HERE, TINY, once, rows
@@ -340,7 +341,7 @@ def test_confirm_tests_the_primary_alone_and_holm_among_the_secondary(tmp_path):
         fake_run(tmp_path, "spread", "pcper", seed, [-30, -15 - 0.5 * seed])
         fake_run(tmp_path, "spread", "per", seed, [-30, -18 - 0.5 * seed])
         fake_run(tmp_path, "spread", "uniform", seed, [-30, -15.5 - 0.5 * seed])
-    text = report.confirm_markdown(report.load_runs(tmp_path), "pcper", "per", ["uniform"], curve=True)
+    text = studies.confirm_markdown(report.load_runs(tmp_path), "pcper", "per", ["uniform"], curve=True)
     assert "**H1**, pcper against per, final return: +3.00" in text and "(two-sided, alone): better (n = 6 vs 6)" in text
     assert "- pcper against uniform, final return: +0.50" in text and "- pcper against per, curve mean: +1.50" in text
     assert text.count("Holm") >= 3
@@ -350,7 +351,7 @@ def test_confirm_tests_the_primary_alone_and_holm_among_the_secondary(tmp_path):
     with pytest.raises(SystemExit) as e:
         run.main(["report", "confirm", str(tmp_path), "--ours", "pcper", "--primary", "is", "--out", str(tmp_path / "c.md")])
     assert e.value.code == 2 and not (tmp_path / "c.md").exists()
-    alone = report.confirm_markdown(report.load_runs(tmp_path), "pcper", "per", [], curve=False)
+    alone = studies.confirm_markdown(report.load_runs(tmp_path), "pcper", "per", [], curve=False)
     assert "**H1**" in alone and "Secondary" not in alone
 
 
@@ -539,7 +540,7 @@ def test_the_peer_script_reads_benchmarls_evaluation_returns(tmp_path):
     assert [(r["frames"], float(r["eval_return_mean"]), r["episodes"]) for r in rows] == [("1000", -25.0, "3"),
                                                                                             ("2000", -19.0, "2")]
     assert float(rows[1]["eval_return_std"]) == pytest.approx(np.sqrt(2), rel=1e-5)  # 6 digits
-    ((steps, returns),) = report.peer_curves(str(tmp_path))
+    ((steps, returns),) = studies.peer_curves(str(tmp_path))
     assert steps.tolist() == [1000, 2000] and returns.tolist() == [-25.0, -19.0]
 
 
@@ -585,14 +586,14 @@ def test_h1_is_judged_at_its_own_p(tmp_path):
     for seed in range(6):  # a difference of 1.3 over the same spread: Welch p = 0.037, between 0.025 and 0.05
         fake_run(tmp_path, "spread", "pcper", seed, [-30, -15 - 0.5 * seed])
         fake_run(tmp_path, "spread", "per", seed, [-30, -16.3 - 0.5 * seed])
-    text = report.confirm_markdown(report.load_runs(tmp_path), "pcper", "per", [], curve=False)
+    text = studies.confirm_markdown(report.load_runs(tmp_path), "pcper", "per", [], curve=False)
     assert "p = 0.0369 (two-sided, alone): better" in text
 
 
 def test_the_mean_curve_stops_where_the_shortest_seed_does(tmp_path):
     fake_run(tmp_path, "spread", "per", 0, [-20, -18, -16])
     fake_run(tmp_path, "spread", "per", 1, [-22, -20, -18, -10, -10])
-    steps, mean = report.mean_curve(report.load_runs(tmp_path), "mean")
+    steps, mean = studies.mean_curve(report.load_runs(tmp_path), "mean")
     assert steps.tolist() == [100, 200, 300] and mean.tolist() == [-21.0, -19.0, -17.0]
 
 
@@ -603,7 +604,7 @@ def test_noise_compares_with_the_seed_sd_of_the_longest_budget(tmp_path):
         fake_run(study, "spread", "per", seed, [long] * 3, name=f"long{seed}")
     e = dict(env="spread", run_dir="x", step=300, episodes=20, seed=0,
              mean=dict(mean=1.0, std=1.0, returns=[0.0] * 10 + [2.0] * 10))
-    row = [line for line in report.noise_markdown([e], str(study)).splitlines() if line.startswith("| `x`")][0]
+    row = [line for line in studies.noise_markdown([e], str(study)).splitlines() if line.startswith("| `x`")][0]
     assert "| 1.00 (2) |" in row  # the 300-step runs' seed SD, 1, with 2 degrees of freedom
 
 
@@ -768,11 +769,11 @@ def test_the_long_figure_marks_plateaus_budgets_and_references(tmp_path, monkeyp
         fake_run(tmp_path, "spread", "per", seed, list(np.minimum(np.arange(40), 20) * 0.5 - 30 + seed))
         fake_run(tmp_path, "spread", "uniform", seed, list(np.minimum(np.arange(40), 10) * 0.5 - 30 + seed))
     runs = report.load_runs(tmp_path)
-    report.plot_long(runs, ["per", "uniform"], tmp_path / "l.png", 5, 0.5, [2000, 4000])
+    studies.plot_long(runs, ["per", "uniform"], tmp_path / "l.png", 5, 0.5, [2000, 4000])
     whole, zoom = figures[-1].axes
     labels = [l.get_label() for l in zoom.lines]
     assert sum("plateau" in l for l in labels) == 2
-    plateau = report.plateau_step(*report.mean_curve([r for r in runs if r["replay"] == "per"], "mean"), 5, 0.5)
+    plateau = studies.plateau_step(*studies.mean_curve([r for r in runs if r["replay"] == "per"], "mean"), 5, 0.5)
     assert plateau is not None and f"per: plateau {plateau:,}" in labels
     assert any(l.startswith("random play") or l.startswith("scripted") for l in [x.get_label() for x in whole.lines])
     assert len(zoom.collections) == 2  # a band per configuration
@@ -803,7 +804,7 @@ def test_a_report_names_the_commits_of_runs_made_from_different_code(tmp_path):
 
 
 def test_a_budget_column_names_its_steps():
-    assert [report.kilo(b) for b in (1500, 2500, 25000, 100000, 400000)] == ["1.5k", "2.5k", "25k", "100k", "400k"]
+    assert [studies.kilo(b) for b in (1500, 2500, 25000, 100000, 400000)] == ["1.5k", "2.5k", "25k", "100k", "400k"]
 
 
 def test_a_report_sets_aside_a_progress_csv_that_is_not_a_runs(tmp_path):

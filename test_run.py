@@ -411,7 +411,7 @@ def test_resume_in_a_folder_that_cannot_be_written_is_one_line(tmp_path, capsys,
 def test_a_full_disk_is_one_line_and_leaves_no_half_file(tmp_path, capsys, monkeypatch, where):
     import errno
     import json as json_module
-    import report as report_module
+    import studies
     full = OSError(errno.ENOSPC, "No space left on device")
     if where == "checkpoint":
         run_dir = train(tmp_path, "--steps", "250", "--stop-at", "100")
@@ -428,7 +428,7 @@ def test_a_full_disk_is_one_line_and_leaves_no_half_file(tmp_path, capsys, monke
             full.filename = args[1].name
             raise full
         monkeypatch.setattr(json_module, "dump", dump)
-        monkeypatch.setattr(report_module, "write_text", lambda path, text: report_module.write_atomically(
+        monkeypatch.setattr(studies, "write_text", lambda path, text: studies.write_atomically(
             path, lambda f: dump(None, f)))
         os.makedirs(tmp_path / "out")
         argv = (["random", "--env", "spread", "--episodes", "2", "--out", str(tmp_path / "out")] if where == "random"
