@@ -821,6 +821,11 @@ def main(argv=None):
     if not os.path.isdir(a.random):
         p.error(f"--random {a.random}: not a folder (python run.py random --env TASK writes one)")
     out = a.out or os.path.join(a.runs_dir, "report")
+    if a.out is None:  # the default under RUNS_DIR, which may be read-only
+        try:
+            writable_folder(out)
+        except argparse.ArgumentTypeError as e:
+            p.error(f"the report's default folder {e}: give --out elsewhere")
     if os.path.isfile(os.path.join(out, "config.json")):
         p.error(f"--out {out} is a run folder; name another folder for the report")
     if a.out and os.path.isfile(os.path.join(out, "table.md")) and not a.overwrite:

@@ -814,3 +814,20 @@ def test_a_report_sets_aside_a_progress_csv_that_is_not_a_runs(tmp_path):
     runs = {r["dir"]: r for r in report.load_runs(str(tmp_path))}
     assert runs[bad]["damaged"] == "progress.csv has no step column (not a run's rows)" and not runs[good]["damaged"]
     report.write_report(str(tmp_path), str(tmp_path / "report"))  # the good run's report, no KeyError
+
+
+def test_a_report_of_a_folder_that_cannot_be_written_is_one_line(tmp_path, capsys, monkeypatch):
+    run.main([*TINY, "--runs-dir", str(tmp_path), "--steps", "60"])
+    real = report._can_write_under
+
+    def read_only(folder):
+        if os.path.abspath(folder).startswith(str(tmp_path)):
+            raise report.argparse.ArgumentTypeError(f"{folder} cannot be written (read-only)")
+        real(folder)
+    monkeypatch.setattr(report, "_can_write_under", read_only)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as stop:
+        run.main(["report", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and "the report's default folder" in err and "give --out elsewhere" in err
+    assert run.main(["report", str(tmp_path), "--out", str(tmp_path.parent / f"{tmp_path.name}-elsewhere")])
