@@ -436,8 +436,9 @@ def table_markdown(runs, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
     for (env, budget), by_replay in table.items():
         random = random_reference(env, random_dir)
         cells_ = [cell_text(by_replay[s], env, s) if s in by_replay else "–" for s in strategies]
-        ref = (f"{random['return'][AGGREGATION[env]]['mean']:.2f} ± {random['return'][AGGREGATION[env]]['std']:.2f}"
-               f" ({random['episodes']} episodes)") if random else "not measured"
+        r = random["return"][AGGREGATION[env]] if random else None
+        ref = (f"{r['mean']:.2f} (s.e. {r['std'] / random['episodes'] ** 0.5:.2f}, {random['episodes']} episodes)"
+               if random else "not measured")
         lines.append(f"| {env} | {budget} | {AGGREGATION[env]} | " + " | ".join(cells_) + f" | {ref} |")
     lines += reference_lines(table, random_dir)
     lines += ["", "PC-PER against each baseline (uniform, IS, ReF-ER), per task and budget: the difference "

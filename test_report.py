@@ -226,7 +226,8 @@ def test_random_play_is_measured_and_read_by_the_report(tmp_path):
     assert measured["episodes"] == 3 and measured["return"]["mean"]["mean"] < -5  # about -27 per agent
     fake_run(tmp_path / "runs", "spread", "pcper", 0, [-20, -15])
     text = report.table_markdown(report.load_runs(tmp_path / "runs"), random_dir=str(tmp_path / "random"))
-    assert f"{measured['return']['mean']['mean']:.2f} ± " in text and "(3 episodes)" in text
+    se = measured["return"]["mean"]["std"] / 3 ** 0.5  # a standard error beside the other cells' ones, not a std
+    assert f"{measured['return']['mean']['mean']:.2f} (s.e. {se:.2f}, 3 episodes)" in text
 
 
 def test_report_writes_every_figure(tmp_path):
@@ -821,7 +822,7 @@ def test_a_report_of_a_folder_that_cannot_be_written_is_one_line(tmp_path, capsy
     real = report._can_write_under
 
     def read_only(folder):
-        if os.path.abspath(folder).startswith(str(tmp_path)):
+        if (os.path.abspath(folder) + os.sep).startswith(str(tmp_path) + os.sep):
             raise report.argparse.ArgumentTypeError(f"{folder} cannot be written (read-only)")
         real(folder)
     monkeypatch.setattr(report, "_can_write_under", read_only)
