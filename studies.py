@@ -37,6 +37,13 @@ def pooled_seed_sd(table):
     return (float(np.sqrt(sum(d * v for d, v in spreads) / dof)) if dof else float("nan")), dof
 
 
+def markdown_file(text):
+    """An argparse type: a .md file whose folder can be written (writable_file)."""
+    if not text.endswith(".md"):
+        raise argparse.ArgumentTypeError(f"must name a .md file (the table; a figure goes beside it); got {text}")
+    return writable_file(text)
+
+
 def subcommand_parser(name, description, runs=False):
     """`run.py report NAME`'s parser: a bad argument is one line and exit status 2, no usage dump;
     with runs, its first argument is the study's folder of runs."""
@@ -135,7 +142,7 @@ def noise_main(argv):
     p.add_argument("evaluations", nargs="+", metavar="EVAL.json", help="files from python run.py evaluate --out")
     p.add_argument("--seeds-from", required=True, metavar="RUNS_DIR", help="the study whose seed SD to compare with")
     p.add_argument("--block", type=int, default=10, help="episodes in one evaluation of the study (default: 10)")
-    p.add_argument("--out", required=True, type=writable_file, metavar="FILE.md", help="a new file for the table")
+    p.add_argument("--out", required=True, type=markdown_file, metavar="FILE.md", help="a new file for the table")
     a = parse_once(p, argv)
     if os.path.exists(a.out):
         p.error(f"--out {a.out} exists already; name a new file")
@@ -232,7 +239,7 @@ def confirm_main(argv):
     p.add_argument("--primary", required=True, help="the configuration of the primary hypothesis")
     p.add_argument("--secondary", action="append", default=[], help="a configuration for a secondary comparison")
     p.add_argument("--curve", action="store_true", help="also compare ours and primary on the curve mean (secondary)")
-    p.add_argument("--out", required=True, type=writable_file, metavar="FILE.md", help="where to write the result")
+    p.add_argument("--out", required=True, type=markdown_file, metavar="FILE.md", help="where to write the result")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     a = parse_once(p, argv)
     if not os.path.isdir(a.runs_dir):
@@ -383,8 +390,6 @@ def budgets_and_out(p, a):
         p.error(f"--budgets must be comma-separated whole steps; got {a.budgets!r}")
     if not budgets or min(budgets) <= 0 or budgets != sorted(set(budgets)):
         p.error(f"--budgets must be positive and ascending; got {a.budgets!r}")
-    if not a.out.endswith(".md"):
-        p.error(f"--out must name a .md file; got {a.out}")
     if os.path.exists(a.out) and not a.overwrite:
         p.error(f"--out {a.out} exists already: give another, or --overwrite")
     return budgets
@@ -398,7 +403,7 @@ def long_main(argv):
     p.add_argument("--budgets", required=True, help="comma-separated steps, ascending, e.g. 25000,50000,75000,100000")
     p.add_argument("--window", type=int, default=10, help="evaluations in the running mean (default: 10)")
     p.add_argument("--rise", type=float, default=0.5, help="the rise that still counts as rising (default: 0.5)")
-    p.add_argument("--out", required=True, type=writable_file, metavar="FILE.md",
+    p.add_argument("--out", required=True, type=markdown_file, metavar="FILE.md",
                    help="where to write the result; the figure goes "
                    "beside it as FILE.png")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
@@ -505,7 +510,7 @@ def curves_main(argv):
                    help="a peer's runs (peers/benchmarl_spread.py's --out), shown as NAME; repeatable")
     p.add_argument("--budgets", required=True, help="comma-separated steps, ascending")
     p.add_argument("--title", default=None, help="the figure's title")
-    p.add_argument("--out", required=True, type=writable_file, metavar="FILE.md",
+    p.add_argument("--out", required=True, type=markdown_file, metavar="FILE.md",
                    help="the table; the figure goes beside it as FILE.png")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     a = parse_once(p, argv)
@@ -598,14 +603,12 @@ def coordinate_main(argv):
     p.add_argument("--control", required=True, help="the configuration the others change one thing of")
     p.add_argument("--margin", type=float, default=COORDINATION_MARGIN,
                    help=f"how far above the nearest reference a return must be (default: {COORDINATION_MARGIN:g})")
-    p.add_argument("--out", required=True, type=writable_file, metavar="FILE.md",
+    p.add_argument("--out", required=True, type=markdown_file, metavar="FILE.md",
                    help="the table; the curves go beside it as FILE.png")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     a = parse_once(p, argv)
     if not (math.isfinite(a.margin) and a.margin >= 0):
         p.error(f"--margin must be a finite number >= 0 (how far above the nearest reference); got {a.margin}")
-    if not a.out.endswith(".md"):
-        p.error(f"--out must name a .md file; got {a.out}")
     if os.path.exists(a.out) and not a.overwrite:
         p.error(f"--out {a.out} exists already: give another, or --overwrite")
     if not os.path.isdir(a.runs_dir):

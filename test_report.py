@@ -832,3 +832,14 @@ def test_a_report_of_a_folder_that_cannot_be_written_is_one_line(tmp_path, capsy
     err = capsys.readouterr().err
     assert stop.value.code == 2 and "the report's default folder" in err and "give --out elsewhere" in err
     assert run.main(["report", str(tmp_path), "--out", str(tmp_path.parent / f"{tmp_path.name}-elsewhere")])
+
+
+@pytest.mark.parametrize("command", [["noise", "e.json", "--seeds-from", "runs"], ["confirm", "runs", "--ours", "a",
+                                     "--primary", "b"], ["long", "runs", "--ours", "a", "--other", "b", "--budgets", "1"],
+                                     ["curves", "runs", "--configurations", "a", "--budgets", "1"],
+                                     ["coordinate", "runs", "--control", "a"]])
+def test_every_study_command_writes_markdown_only(command, capsys):
+    with pytest.raises(SystemExit) as stop:
+        run.main(["report", *command, "--out", "x.txt"])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and "--out: must name a .md file" in err and len(err.strip().splitlines()) == 1
