@@ -156,10 +156,12 @@ def learner(args, e):
         return MATD3(e.obs_dims, e.act_dims, e.state_dim, hidden=args.hidden, lr=args.lr, gamma=args.gamma,
                      tau=args.tau, explore_std=args.explore_std, target_std=args.target_std,
                      target_clip=args.target_clip, policy_delay=args.policy_delay, device=args.device)
-    # the most entropy an action in [-1, 1]^A has is A log 2 (uniform): a target at or above it drives alpha up forever
-    if args.target_entropy is not None and args.target_entropy >= min(e.act_dims) * math.log(2):
-        raise ValueError(f"--target-entropy {args.target_entropy:g}: must be below {min(e.act_dims) * math.log(2):.3g}, "
-                         f"the entropy of a uniform action of {min(e.act_dims)} dimensions in [-1, 1] (--env {args.env})")
+    # the most entropy an action in [-1, 1]^A has is A log 2 (uniform): a target at or above it
+    # drives alpha up forever
+    most = min(e.act_dims) * math.log(2)
+    if args.target_entropy is not None and args.target_entropy >= most:
+        raise ValueError(f"--target-entropy {args.target_entropy:g}: must be below {most:.3g}, the entropy of a "
+                         f"uniform action of {min(e.act_dims)} dimensions in [-1, 1] (--env {args.env})")
     return MASAC(e.obs_dims, e.act_dims, e.state_dim, hidden=args.hidden, lr=args.lr, gamma=args.gamma,
                  tau=args.tau, alpha0=args.alpha0, autotune=args.autotune, device=args.device,
                  correction=args.replay if args.replay in ("is", "refer") else "none",
