@@ -735,9 +735,8 @@ class Batch:
     rew: (B, N); state, next_state: (B, state_dim), None without a state; terminated: (B,) (1.0 =
     terminal; truncation is never stored as terminal); horizon: (B,) the environment steps each row
     spans (1 but for n-step rows, whose bootstrap the learner discounts by gamma ** horizon); psi:
-    per agent a dict of (B, A_i) arrays, the
-    snapshot recorded when the row was collected; idx: (B,) row indices for update; weights: (B,)
-    loss weights (ones unless PER weights are on). One agent (sizes given as ints): obs, act,
+    per agent a dict of (B, A_i) arrays, the snapshot recorded when the row was collected; idx: (B,)
+    row indices for update; weights: (B,) loss weights (ones unless PER weights are on). One agent (sizes given as ints): obs, act,
     next_obs are (B, dim) arrays, rew (B,) and psi one dict.
     """
     obs: list
@@ -1554,7 +1553,7 @@ def _load(cls, path):
         n = meta["scalars"]["size"]
         if f["record"].shape[1:] != buf.record.shape[1:]:
             raise ValueError(f"{path} was written by another version of pcper.py: its rows have "
-                             f"{f['record'].shape[1:]} columns, this version's {buf.record.shape[1:]}")
+                             f"{f['record'].shape[-1]} columns, this version's {buf.record.shape[1]}")
         for name in ("record", "drift", "added_at", "drift_at"):
             getattr(buf, name)[:n] = f[name]
         buf.measured.flags[:n] = f["measured"]
