@@ -4,6 +4,7 @@
     python bench.py --quick    # small sizes, few iterations: a smoke run (seconds)
     python bench.py --only cost --out /tmp/cost    # also writes /tmp/cost/cost.md and cost.png
     python bench.py --only one-agent --baseline OLD/pcper.py    # the one-agent step against another pcper.py's
+    python bench.py --only one-agent --baseline general         # ... against this one's without its one-row paths
 
 Four parts:
 - replay: one buffer iteration (update_radius, sample(128), update(idx, td_error, psi_new)) for
@@ -289,6 +290,22 @@ def one_agent_core_step(rows, rng, obs_dim, act_dim, refresh=1024, every=32):
         if next(steps) % every == 0:
             remeasure((buf.ptr + np.arange(refresh) * 97) % rows)
     return step
+
+
+def general_pcper():
+    """This pcper.py as a module of its own with its one-row paths off: every add is packed by the
+    general _pack and every one-row index write goes through LadderIndex.set's general _store, so
+    that the one-agent step shows what the one-row paths buy."""
+    module = load_pcper(os.path.join(os.path.dirname(os.path.abspath(__file__)), "pcper.py"))
+    module._pack_one = lambda *args: None  # _pack_add then packs through _pack
+
+    def set_one(index, row, priority):
+        rows = np.array([row])
+        bucket = index.ladder.bucket(index.drift[rows]) if index.ladder is not None else np.zeros(1, np.int16)
+        index._store(rows, bucket, np.array([priority], np.float32))
+    module.LadderIndex.set_one = set_one
+    module.__file__ = "this pcper.py with its one-row paths off"
+    return module
 
 
 def load_pcper(path):
@@ -885,7 +902,8 @@ def main():
                         "cost.md in --out")
     parser.add_argument("--baseline", metavar="PCPER_PY", default=None,
                         help="with --only one-agent: also time this other copy of pcper.py (say, an older checkout's) "
-                        "as a case, and this pcper step's ratio to it")
+                        "as a case, and this pcper step's ratio to it; 'general': this pcper.py with its one-row "
+                        "paths off")
     parser.add_argument("--only", choices=["replay", "masac", "cost", "share", "flat", "fidelity", "checkpoint",
                                            "threads", "one-agent", "eval-share", "cost-figure"],
                         default=None,
@@ -896,7 +914,7 @@ def main():
     baseline = None
     if args.baseline is not None:
         try:
-            baseline = load_pcper(args.baseline)
+            baseline = general_pcper() if args.baseline == "general" else load_pcper(args.baseline)
         except Exception as e:  # a missing file, or one that is not a pcper.py
             parser.error(f"--baseline {args.baseline} does not load as a pcper.py ({type(e).__name__}: {e})")
     out = args.out
