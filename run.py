@@ -619,13 +619,14 @@ def strip_flags(argv, names, switches=()):
 
 def grid_runs(parser, args, argv):
     """The grid's runs, each as (Namespace, argv) with every flag checked: strategies x seeds, each
-    given only the flags it reads (the others record their defaults)."""
+    given only the flags it reads (the others record their defaults). Seed by seed, the strategies
+    taking turns, so that a grid stopped part way leaves every strategy with the same seeds."""
     launch = ("--replay", "--seeds", "--seed", "--workers", "--ray", "--runs-dir", "--threads")
     base = strip_flags(argv, launch, switches(parser)) + ["--runs-dir", args.runs_dir, "--threads", str(args.threads)]
     flags = {act.dest: act.option_strings for act in parser._actions}
     planned = []
-    for replay in args.replay:
-        for seed in (args.seeds if args.seeds is not None else [args.seed]):
+    for seed in (args.seeds if args.seeds is not None else [args.seed]):
+        for replay in args.replay:
             job = base + ["--replay", replay, "--seed", str(seed)]
             job_args = parser.parse_args(job)
             job_args.replay = replay

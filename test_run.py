@@ -739,6 +739,13 @@ def test_a_grid_gives_each_flag_to_the_runs_that_read_it(tmp_path):
     assert not grid.same_experiment({**configs["pcper"], "refresh_rows": 256}, configs["pcper"])
 
 
+def test_a_grid_runs_seed_by_seed_with_the_strategies_taking_turns(tmp_path):
+    parser = run.build_parser()
+    argv = [*TINY, "--runs-dir", str(tmp_path), "--steps", "60", "--replay", "pcper,refer", "--seeds", "3,4"]
+    planned = run.grid_runs(parser, parser.parse_args(argv), argv)
+    assert [(a.seed, a.replay) for a, _ in planned] == [(3, "pcper"), (3, "refer"), (4, "pcper"), (4, "refer")]
+
+
 def test_ray_never_takes_a_flag_for_its_address():
     assert run.ray_address_apart(["--ray", "--steps", "160"]) == ["--ray=local", "--steps", "160"]
     assert run.ray_address_apart(["--steps", "1", "--ray"]) == ["--steps", "1", "--ray=local"]
