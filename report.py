@@ -224,7 +224,11 @@ PALETTE = {"uniform": "#0072B2", "per": "#E69F00", "is": "#56B4E9", "refer": "#9
            # the settings study's arms, and the peer drawn beside our learner
            "uniform gamma=0.95": "#EE6677", "uniform critic LayerNorm": "#AA3377", "uniform actor_lr=0.0003": "#66CCEE",
            "uniform batch=1024": "#CCBB44", "uniform alpha=0.01 fixed": "#BBCC33", "uniform shared actor": "#EE8866",
-           "BenchMARL MASAC": "#228833"}
+           "BenchMARL MASAC": "#228833",
+           # the coordination screen's arms (results/spread_coordinate/)
+           "uniform gamma=0.95 train_frequency=4": "#997700", "uniform gamma=0.95 target_entropy=-2": "#6699CC",
+           "uniform gamma=0.95 n_step=5": "#6A3D9A", "uniform gamma=0.95 critic LayerNorm": "#8C564B",
+           "uniform gamma=0.9": "#1B9E77", "uniform gamma=0.9 train_frequency=4": "#D62728"}
 # for configurations PALETTE does not name: none of its colours, so that none reads as one of its own
 OTHER_COLOURS = ["#4477AA", "#77AADD", "#99DDFF", "#FFAABB", "#AAAA00", "#CC6677", "#44BB99", "#EEDD88"]
 
