@@ -65,9 +65,9 @@ def find_run(args):
 
 def same_experiment(a, b):
     """Two configs describe the same experiment: the budget may grow, the folder may have moved, the
-    code may be another commit's, and settings that the run does not read (a uniform run's refresh,
-    say) may differ."""
-    differ_freely = {"steps", "runs_dir", "commit", "dirty"} | unread(a) | unread(b)
+    code may be another commit's, its values may come from a --preset or from their flags, and
+    settings that the run does not read (a uniform run's refresh, say) may differ."""
+    differ_freely = {"steps", "runs_dir", "commit", "dirty", "preset", "preset_set"} | unread(a) | unread(b)
     return {k: v for k, v in a.items() if k not in differ_freely} == {k: v for k, v in b.items() if k not in differ_freely}
 
 

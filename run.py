@@ -24,6 +24,7 @@ import os
 import signal
 import sys
 import time
+import types
 
 import numpy as np
 import torch
@@ -48,6 +49,12 @@ RESUME_FLAGS = ("--steps", "--stop-at", "--checkpoint-minutes", "--no-progress",
 EVALUATION = {"spread": (1000, 100), "multiwalker": (5000, 10), "halfcheetah": (5000, 10), "hopper": (5000, 10),
               "pusher": (5000, 10)}
 BUDGETS = {"spread": 400_000, "multiwalker": 300_000, "halfcheetah": 400_000, "hopper": 400_000, "pusher": 300_000}
+# --preset NAME: a study's chosen learner settings in one word, for the task and learner it chose them
+# on; each value is a flag's (by its destination), and a flag given on the command line wins over it
+PRESETS = {
+    "coordinate": dict(env="spread", algo="masac", study="results/spread_coordinate/",
+                       values=dict(gamma=0.95, train_frequency=4)),
+}
 
 
 # --- arguments ---------------------------------------------------------------------------------
@@ -55,6 +62,37 @@ BUDGETS = {"spread": 400_000, "multiwalker": 300_000, "halfcheetah": 400_000, "h
 class Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit status 2, no usage dump or traceback
         self.exit(2, f"{self.prog}: error: {message}\n")
+
+    def parse_known_args(self, args=None, namespace=None):
+        """argparse's, then --preset's values for the flags that args does not give."""
+        args = sys.argv[1:] if args is None else list(args)
+        parsed, extra = super().parse_known_args(args, namespace)
+        if hasattr(parsed, "preset"):
+            parsed.preset_set = {}
+            if parsed.preset is not None:
+                apply_preset(self, parsed, args)
+        return parsed, extra
+
+
+def apply_preset(parser, args, argv):
+    """Set args' values from its --preset (PRESETS) where argv gives no flag for them, and record
+    which it set in args.preset_set; a task or learner other than the preset's is refused."""
+    preset = PRESETS[args.preset]
+    for key in ("env", "algo"):
+        if getattr(args, key) != preset[key]:
+            parser.error(f"--preset {args.preset} holds settings chosen for --env {preset['env']} --algo "
+                         f"{preset['algo']} ({preset['study']}); with --{key} {getattr(args, key)} give the flags themselves")
+    given = {a.dest for a in parser._actions if set(a.option_strings) & set(given_flags(parser, argv))}
+    ignored = unread(types.SimpleNamespace(**{**vars(args), "replay": args.replay[0]}))  # a value the run never reads stays at its default
+    args.preset_set = {k: v for k, v in preset["values"].items() if k not in given and k not in ignored}
+    vars(args).update(args.preset_set)
+
+
+def preset_help():
+    """--preset's help: what each preset sets."""
+    flag = lambda k, v: f"--{k.replace('_', '-')}" + ("" if v is True else f" {v:g}")
+    return "; ".join(f"{name} sets " + " ".join(flag(k, v) for k, v in p["values"].items())
+                     + f" (chosen for --env {p['env']} --algo {p['algo']}: {p['study']})" for name, p in PRESETS.items())
 
 
 class HelpFormatter(argparse.HelpFormatter):
@@ -207,6 +245,8 @@ def build_parser():
       help="also checkpoint after this many minutes of wall time since the last checkpoint")
     learner_arguments(a)
     replay_arguments(a)
+    a("--preset", choices=list(PRESETS), default=None,
+      help=f"a study's chosen learner settings in one word; a flag given explicitly wins over its value: {preset_help()}")
     a("--device", default="cpu", help="torch device: cpu, or cuda (cuda:N) when present")
     a("--threads", type=threads_arg, default=None,
       help=f"torch CPU threads, or auto: a single run's default, which measures its updates at 1 and at every "

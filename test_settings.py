@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+import grid
 import run
 import training
 from masac import MASAC
@@ -149,3 +150,70 @@ def test_the_settings_reach_config_json_and_the_learner(tmp_path):
 def test_bad_values_of_the_settings_are_one_line(tmp_path, capsys, flags, message):
     assert message in fails(capsys, tiny("--runs-dir", str(tmp_path / "runs"), "--steps", "60", *flags))
     assert not (tmp_path / "runs").exists()
+
+
+# --- --preset ----------------------------------------------------------------------------------
+
+TEST_PRESET = dict(env="spread", algo="masac", study="a study", values=dict(gamma=0.9, train_frequency=2,
+                                                                             target_entropy=-2.0, critic_layernorm=True))
+
+
+def parsed(*flags):
+    return run.build_parser().parse_args(list(flags))
+
+
+def test_a_preset_sets_its_values_and_an_explicit_flag_wins(monkeypatch):
+    monkeypatch.setitem(run.PRESETS, "coordinate", TEST_PRESET)
+    plain, preset = parsed(), parsed("--preset", "coordinate")
+    assert (plain.gamma, plain.train_frequency, plain.target_entropy, plain.critic_layernorm) == (0.99, 1, None, False)
+    assert (preset.gamma, preset.train_frequency, preset.target_entropy, preset.critic_layernorm) == (0.9, 2, -2.0, True)
+    assert preset.preset_set == TEST_PRESET["values"] and plain.preset_set == {}
+    for flags in (["--gamma", "0.8", "--preset", "coordinate"], ["--preset=coordinate", "--gamma=0.8"]):
+        mixed = parsed(*flags)  # given before or after --preset, the flag wins
+        assert mixed.gamma == 0.8 and mixed.train_frequency == 2 and "gamma" not in mixed.preset_set
+    # a value the run does not read is left at its default: no autotune, no entropy target
+    fixed = parsed("--preset", "coordinate", "--no-autotune")
+    assert fixed.target_entropy is None and "target_entropy" not in fixed.preset_set and fixed.gamma == 0.9
+
+
+def test_a_run_with_a_preset_records_it_and_is_the_same_experiment_as_its_flags(tmp_path, monkeypatch):
+    monkeypatch.setitem(run.PRESETS, "coordinate", TEST_PRESET)
+    run_dir = train(tmp_path, "--steps", "100", "--preset", "coordinate", "--seed", "3")
+    config = training.read_config(os.path.join(run_dir, "config.json"))
+    assert config["preset"] == "coordinate" and config["preset_set"] == TEST_PRESET["values"]
+    assert (config["gamma"], config["train_frequency"], config["target_entropy"]) == (0.9, 2, -2.0)
+    by_flags = parsed(*tiny("--runs-dir", str(tmp_path), "--steps", "100", "--seed", "3", "--gamma", "0.9",
+                            "--train-frequency", "2", "--target-entropy", "-2", "--critic-layernorm"))
+    by_flags.replay = by_flags.replay[0]
+    run.check_args(run.build_parser(), by_flags)  # as the grid checks its runs' settings
+    assert grid.find_run(by_flags) == run_dir  # a grid given the flags skips the preset's run, and the reverse
+    by_flags.gamma = 0.95
+    assert grid.find_run(by_flags) is None
+
+
+def test_the_preset_in_help_and_its_values_valid():
+    text = " ".join(run.build_parser().format_help().split())
+    for name, preset in run.PRESETS.items():
+        args = parsed("--preset", name, "--env", preset["env"], "--algo", preset["algo"])
+        args.replay = args.replay[0]
+        run.check_args(run.build_parser(), args)  # the preset's values pass the flags' own checks
+        assert args.preset_set == preset["values"] and all(getattr(args, k) == v for k, v in preset["values"].items())
+        for key in preset["values"]:
+            assert f"--{key.replace('_', '-')}" in text.split(f"{name} sets")[1].split(";")[0]
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--preset", "fast"], "argument --preset: invalid choice: 'fast' (choose from"),
+    (["--preset", "coordinate", "--env", "hopper"], "--preset coordinate holds settings chosen for --env spread"),
+    (["--preset", "coordinate", "--algo", "matd3"], "with --algo matd3 give the flags themselves"),
+    (["--preset", "coordinate", "--preset", "coordinate"], "--preset is given twice"),
+])
+def test_bad_presets_are_refused(tmp_path, capsys, flags, message):
+    assert message in fails(capsys, tiny("--runs-dir", str(tmp_path / "runs")) + flags)
+    assert not (tmp_path / "runs").exists() or not os.listdir(tmp_path / "runs")
+
+
+def test_a_preset_is_not_given_to_a_resumed_run(tmp_path, capsys):
+    run_dir = train(tmp_path, "--steps", "100", "--stop-at", "50")
+    capsys.readouterr()
+    assert "would change the run" in fails(capsys, ["--resume", run_dir, "--preset", "coordinate"])

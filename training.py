@@ -35,7 +35,7 @@ THREAD_CAP = 4
 # settings added after runs were recorded, with the value every earlier run had
 LATER_SETTINGS = dict(algo="masac", drift="gaussian", explore_std=0.1, target_std=0.2, target_clip=0.5,
                       policy_delay=2, actor_lr=None, critic_layernorm=False, shared_actor=False, train_frequency=1,
-                      gradient_steps=1, target_entropy=None, n_step=1)
+                      gradient_steps=1, target_entropy=None, n_step=1, preset=None, preset_set={})
 
 
 # --- the task, the learner, and the loop ----------------------------------------------------------
