@@ -83,7 +83,8 @@ def apply_preset(parser, args, argv):
             parser.error(f"--preset {args.preset} holds settings chosen for --env {preset['env']} --algo "
                          f"{preset['algo']} ({preset['study']}); with --{key} {getattr(args, key)} give the flags themselves")
     given = {a.dest for a in parser._actions if set(a.option_strings) & set(given_flags(parser, argv))}
-    ignored = unread(types.SimpleNamespace(**{**vars(args), "replay": args.replay[0]}))  # a value the run never reads stays at its default
+    # a value that the run never reads (under every strategy of a grid) stays at its default
+    ignored = set.intersection(*(unread(types.SimpleNamespace(**{**vars(args), "replay": r})) for r in args.replay))
     args.preset_set = {k: v for k, v in preset["values"].items() if k not in given and k not in ignored}
     vars(args).update(args.preset_set)
 

@@ -176,6 +176,14 @@ def test_a_preset_sets_its_values_and_an_explicit_flag_wins(monkeypatch):
     assert fixed.target_entropy is None and "target_entropy" not in fixed.preset_set and fixed.gamma == 0.9
 
 
+def test_a_preset_value_read_by_one_strategy_of_a_grid_is_set(monkeypatch):
+    monkeypatch.setitem(run.PRESETS, "coordinate", dict(TEST_PRESET, values=dict(gamma=0.9, per_alpha=0.5)))
+    assert parsed("--preset", "coordinate", "--replay", "uniform").preset_set == dict(gamma=0.9)
+    for replays in ("uniform,per", "per,uniform"):
+        grid_args = parsed("--preset", "coordinate", "--replay", replays)
+        assert grid_args.preset_set == dict(gamma=0.9, per_alpha=0.5) and grid_args.per_alpha == 0.5
+
+
 def test_a_run_with_a_preset_records_it_and_is_the_same_experiment_as_its_flags(tmp_path, monkeypatch):
     monkeypatch.setitem(run.PRESETS, "coordinate", TEST_PRESET)
     run_dir = train(tmp_path, "--steps", "100", "--preset", "coordinate", "--seed", "3")
