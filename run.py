@@ -53,7 +53,7 @@ BUDGETS = {"spread": 400_000, "multiwalker": 300_000, "halfcheetah": 400_000, "h
 # on; each value is a flag's (by its destination), and a flag given on the command line wins over it
 PRESETS = {
     "coordinate": dict(env="spread", algo="masac", study="results/spread_coordinate/",
-                       values=dict(gamma=0.95, train_frequency=4)),
+                       values=dict(gamma=0.9, train_frequency=4)),
 }
 
 
