@@ -130,7 +130,7 @@ def load_runs(runs_dir):
         except (OSError, ValueError, KeyError, TypeError) as e:
             runs.append(dict(dir=root, env=None, replay=None, strategy=None, seed=None, steps=0, reached=0, rows=[],
                              damaged=f"config.json is not a run's ({type(e).__name__}: {e})", algo="masac",
-                             learning_starts=0, zeta_target=None))
+                             learning_starts=0, zeta_target=None, learner=""))
             continue
         with open(os.path.join(root, "progress.csv"), newline="") as f:
             reader = csv.DictReader(f)
@@ -141,12 +141,24 @@ def load_runs(runs_dir):
                          seed=config["seed"], steps=config["steps"], damaged=damaged,
                          reached=int(rows[-1]["step"]) if rows and not damaged else 0,
                          learning_starts=config.get("learning_starts", 0), zeta_target=config.get("zeta_target"),
-                         algo=config.get("algo", "masac"), rows=rows, code=code_label(config)))
+                         algo=config.get("algo", "masac"), rows=rows, code=code_label(config),
+                         learner=learner_label(config)))
     if len({r["algo"] for r in runs}) > 1:  # learners side by side: their configurations stay apart
         for r in runs:
             if r["replay"] is not None:
                 r["replay"] += f" [{r['algo']}]" if r["algo"] != "masac" else ""
     return runs
+
+
+def shared_learner(runs):
+    """Where every run departs from the paper's learner in one and the same way (a --preset, say):
+    that departure, and the runs named without it, so that a study at one learner reads as Table I
+    does (pcper, refer, ...); else "" and the runs as they are. Learners side by side stay apart."""
+    named = [r for r in runs if r["replay"] is not None]
+    learners = {r["learner"] for r in named}
+    if len(learners) != 1 or len({r["algo"] for r in named}) > 1 or not (suffix := learners.pop()):
+        return "", runs
+    return suffix.strip(), [dict(r, replay=r["replay"][:-len(suffix)]) if r["replay"] is not None else r for r in runs]
 
 
 def code_label(config):
@@ -414,15 +426,17 @@ def cell_text(cell, env, s):
     return text
 
 
-def table_markdown(runs, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
+def table_markdown(runs, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR, learner=""):
     """Table I's layout from measured runs, then pcper against each baseline, the paper's headline
-    figure, and what was set aside."""
+    figure, and what was set aside. learner: the departure from the paper's learner that every run
+    shares (shared_learner), which the names then leave out."""
     table, unfinished, duplicates = cells(runs, fraction)
     present = {name for t in table.values() for name in t}
     strategies = [s for s in STRATEGIES if s in present] + sorted(present - set(STRATEGIES))
     learners = sorted({r["algo"] for r in runs})
-    lines = [f"Learner: {', '.join(learners)}." + (" A configuration's name carries its learner unless it is "
-             "masac." if len(learners) > 1 else ""), "",
+    lines = [f"Learner: {', '.join(learners)}" + (f", every run at {learner} (the paper's settings otherwise), which "
+             "the configurations' names leave out" if learner else "") + "." +
+             (" A configuration's name carries its learner unless it is masac." if len(learners) > 1 else ""), "",
              f"Final return: per run, the mean of its evaluations (deterministic policy) in the last "
              f"{100 * fraction:g} % of its steps, at least one; per cell, mean ± std over seeds (n seeds), "
              f"then the interquartile mean (IQM; from {MIN_IQM_SEEDS} seeds) with a 95 % bootstrap interval over "
@@ -754,11 +768,11 @@ def plot_tradeoff(runs, env, path, title):
 
 def write_report(runs_dir, out, fraction=FINAL_FRACTION, random_dir=RANDOM_DIR):
     """table.md and, per task and budget, the figures, from the runs in runs_dir."""
-    runs = load_runs(runs_dir)
+    learner, runs = shared_learner(load_runs(runs_dir))
     if not runs:
         raise ValueError(f"no runs (config.json + progress.csv) under {runs_dir}")
     os.makedirs(out, exist_ok=True)
-    text = table_markdown(runs, fraction, random_dir) + code_note([r for r in runs if not r["damaged"]])
+    text = table_markdown(runs, fraction, random_dir, learner) + code_note([r for r in runs if not r["damaged"]])
     write_atomically(os.path.join(out, "table.md"), lambda f: f.write(text))
     table, _, _ = cells(runs, fraction)
     for env, budget in table:

@@ -21,8 +21,8 @@ import sys
 import numpy as np
 
 from report import (AGGREGATION, FINAL_FRACTION, REFERENCE_DIR, cells, code_note, colour, draw_curve, draw_references,
-                    evaluations, finals, load_runs, parse_once, random_reference, scripted_references, shown,
-                    writable_file, write_atomically)
+                    evaluations, finals, load_runs, parse_once, random_reference, scripted_references, shared_learner,
+                    shown, writable_file, write_atomically)
 from stats import (LEVEL, block_means, detectable, holm_levels, plateau_step, share_interval, shared_episodes_se, verdict,
                    welch, welch_power)
 
@@ -181,11 +181,11 @@ def noise_main(argv):
 
 # --- a pre-registered test: python run.py report confirm RUNS_DIR --ours NAME --primary NAME ... ----
 
-def confirm_markdown(runs, ours, primary, secondary, curve, level=LEVEL):
+def confirm_markdown(runs, ours, primary, secondary, curve, level=LEVEL, learner=""):
     """The confirmatory test: ours against primary on the final return, Welch alone (H1); then
     ours against each of secondary on the final return and, with curve, ours against primary on
     the curve mean, Holm's step-down correction among those. runs: load_runs' runs of one task
-    and budget."""
+    and budget; learner: the departure from the paper's learner they share (shared_learner)."""
     table, unfinished, _ = cells(runs)
     if len(table) != 1:
         raise ValueError(f"expected the runs of one task and budget; got {sorted(table)}")
@@ -204,7 +204,8 @@ def confirm_markdown(runs, ours, primary, secondary, curve, level=LEVEL):
     sd = float(np.sqrt(((len(a) - 1) * a.var(ddof=1) + (len(b) - 1) * b.var(ddof=1)) / (len(a) + len(b) - 2)))
     words = verdict(diff, p, level)
     lines = [f"Confirmatory test, {env}, {budget} steps ({AGGREGATION[env]} over agents; final return = the mean of "
-             f"the evaluations in the last {100 * FINAL_FRACTION:g} % of the steps).", "",
+             f"the evaluations in the last {100 * FINAL_FRACTION:g} % of the steps)" +
+             (f"; every run at {learner}, which the configurations' names leave out" if learner else "") + ".", "",
              "| configuration | seeds | final return, mean ± std | curve mean, mean ± std |", "|---|---:|---:|---:|"]
     for name in (ours, primary, *secondary):
         f, c = value(name, "final"), value(name, "curve")
@@ -250,7 +251,8 @@ def confirm_main(argv):
         p.error(f"--ours, --primary and --secondary must name different configurations; got --ours {a.ours!r}, "
                 f"--primary {a.primary!r}, --secondary {a.secondary}")
     try:
-        text = confirm_markdown(load_runs(a.runs_dir), a.ours, a.primary, a.secondary, a.curve)
+        learner, runs = shared_learner(load_runs(a.runs_dir))
+        text = confirm_markdown(runs, a.ours, a.primary, a.secondary, a.curve, learner=learner)
     except ValueError as e:  # runs that do not make the comparison asked for
         p.error(str(e))
     write_text(a.out, text)

@@ -557,6 +557,31 @@ def test_a_learner_setting_away_from_the_papers_names_its_configuration(tmp_path
     assert report.label(dict(replay="per", gamma=0.99, batch_size=128, actor_lr=None)) == "per"
 
 
+def test_runs_that_share_one_learner_departure_are_named_by_their_strategy_in_table_i_and_confirm(tmp_path, capsys):
+    preset = dict(gamma=0.9, train_frequency=4)  # --preset coordinate's kind of study: one learner, every arm
+    for seed in range(2):
+        for replay, final in (("pcper", -9.0), ("refer", -10.0), ("uniform", -11.0)):
+            fake_run(tmp_path / "runs", "spread", replay, seed, [-20, final - seed], **preset)
+    learner, runs = report.shared_learner(report.load_runs(tmp_path / "runs"))
+    assert learner == "gamma=0.9 train_frequency=4" and sorted({r["replay"] for r in runs}) == ["pcper", "refer", "uniform"]
+    report.write_report(str(tmp_path / "runs"), str(tmp_path / "out"))
+    text = (tmp_path / "out" / "table.md").read_text()
+    assert text.startswith("Learner: masac, every run at gamma=0.9 train_frequency=4 (the paper's settings otherwise)")
+    assert "| uniform | pcper | refer |" in text and "paper: -8.4 ± 2.1" in text and "paper: -10.1 ± 2.4" in text
+    assert "spread, 200 steps: pcper -9.50; strongest baseline by mean final return: refer (-10.50)" in text
+    run.main(["report", "confirm", str(tmp_path / "runs"), "--ours", "pcper", "--primary", "refer",
+              "--secondary", "uniform", "--out", str(tmp_path / "confirm.md")])
+    assert "; every run at gamma=0.9 train_frequency=4, which the configurations' names leave out." in \
+        (tmp_path / "confirm.md").read_text()
+    # a departure that not every run shares stays in the names, and a folder at the paper's learner is as it was
+    fake_run(tmp_path / "runs", "spread", "pcper", 5, [-20, -9], gamma=0.9)
+    assert report.shared_learner(report.load_runs(tmp_path / "runs"))[0] == ""
+    fake_run(tmp_path / "plain", "spread", "pcper", 0, [-20, -9])
+    learner, runs = report.shared_learner(report.load_runs(tmp_path / "plain"))
+    assert learner == "" and runs[0]["replay"] == "pcper"
+    capsys.readouterr()
+
+
 def test_the_coordination_rule_needs_both_the_return_and_the_landmarks(tmp_path, monkeypatch, capsys):
     refs = tmp_path / "reference"
     write_reference(refs, "nearest", -15.0, 1.9)
