@@ -453,6 +453,24 @@ def test_every_committed_table_recomputes_from_the_committed_runs(study, monkeyp
         "curves", "results/spread_peer/runs", "results/spread_long/runs", "--configurations", "uniform,per",
         "--peer", "BenchMARL MASAC=results/spread_peer/benchmarl", "--budgets", "25000,50000,75000,100000",
         "--title", "spread: our MASAC (uniform, per) beside BenchMARL's MASAC, descriptive"]),
+    ("results/spread_coordinate/coordinate.md", ["coordinate", "results/spread_coordinate/runs", "--control",
+                                                 "uniform gamma=0.95"]),
+    ("results/spread_coordinate/coordinate_400k.md", ["coordinate", "results/spread_coordinate/runs_400k", "--control",
+                                                      "uniform gamma=0.95 train_frequency=4"]),
+    ("results/spread_coordinate/curves.md", [
+        "curves", "results/spread_coordinate/runs", "--configurations", "uniform gamma=0.95,uniform gamma=0.95 "
+        "train_frequency=4,uniform gamma=0.95 target_entropy=-2,uniform gamma=0.95 n_step=5,uniform gamma=0.95 critic "
+        "LayerNorm,uniform gamma=0.9", "--budgets", "25000,50000,75000,100000"]),
+    ("results/spread_coordinate/curves_400k.md", [
+        "curves", "results/spread_coordinate/runs_400k", "--configurations",
+        "uniform gamma=0.95 train_frequency=4,uniform gamma=0.9 train_frequency=4",
+        "--budgets", "25000,50000,75000,100000,200000,300000,400000"]),
+    ("results/spread_coordinate/preset.md", [
+        "curves", "results/spread_peer/runs", "results/spread_coordinate/runs_400k", "--configurations",
+        "uniform,uniform gamma=0.9 train_frequency=4", "--budgets", "25000,50000,75000,100000",
+        "--title", "Simple Spread: the paper's settings and --preset coordinate (uniform replay)"]),
+    ("results/preset_noise/noise.md", ["noise", *sorted(glob.glob(os.path.join(HERE, "results/preset_noise/*.json"))),
+                                       "--seeds-from", "results/spread_coordinate/runs_400k", "--block", "100"]),
 ])
 def test_the_committed_reports_recompute_by_their_commands(committed, argv, tmp_path,
                                                             monkeypatch, capsys):
